@@ -1,0 +1,52 @@
+# sacla-jax: every target that needs Python depends on the venv, so `make test` works on a
+# fresh clone. The venv is rebuilt only when pyproject.toml changes.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+ENV ?= pendulum
+STEPS ?=
+SEEDS ?=
+METHODS ?=
+OUT ?=
+TRAIN_ARGS := $(if $(STEPS),--steps $(STEPS)) $(if $(SEEDS),--seeds $(SEEDS)) \
+              $(if $(METHODS),--methods $(METHODS)) $(if $(OUT),--out $(OUT))
+
+.PHONY: install test test-slow lint bench train evaluate figures paper clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@echo ">> creating $(VENV) and installing sacla-jax with its test extra (about a minute)"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m pip install -q --upgrade pip
+	@$(PY) -m pip install -q -e '.[test,tensorboard]'
+	@touch $(STAMP)
+	@echo ">> environment ready"
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	$(PY) -m sacla_jax.bench $(BENCH_ARGS)
+
+train: $(STAMP)
+	$(PY) -m sacla_jax train --env $(ENV) $(TRAIN_ARGS) $(ARGS)
+
+evaluate: $(STAMP)
+	$(PY) -m sacla_jax evaluate $(RUN) $(ARGS)
+
+figures: $(STAMP)
+	$(PY) -m sacla_jax plot $(RUN) $(ARGS)
+
+paper: $(STAMP)
+	$(PY) -m experiments.paper --env $(ENV) $(ARGS)
+
+clean:
+	rm -rf $(VENV) *.egg-info

@@ -1,0 +1,120 @@
+"""Step-by-step parity of envs.make("pendulum") with Gymnasium's InvertedPendulum-v4.
+
+Both start from the same qpos/qvel and get the same actions (ours in [-1, 1], Gymnasium's
+times 3). A wrong action scale, frame skip or termination angle breaks these tests.
+"""
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+STEPS = 100
+# Float32 MJX against float64 C MuJoCo: 1e-4 while no joint limit is active. Once the
+# pole lies on its 90 degree stop or the cart on its rail end (long after the episode
+# terminated) the limit-constraint solve in float32 adds up to ~4e-4 on velocities.
+TOL_FREE = 1e-4
+TOL_ON_LIMIT = 1e-3
+
+
+def _action_sequence(kind: str, rng: np.random.Generator) -> np.ndarray:
+    t = np.arange(STEPS)
+    if kind == "random":
+        return rng.uniform(-1, 1, (STEPS, 1))
+    if kind == "bang_bang":
+        return np.where((t // 5) % 2 == 0, 1.0, -1.0)[:, None]
+    if kind == "zero":
+        return np.zeros((STEPS, 1))
+    if kind == "small":
+        return 0.05 * np.sin(0.3 * t)[:, None]
+    raise ValueError(kind)
+
+
+def _gym_rollout(seed: int, actions: np.ndarray):
+    env = gym.make("InvertedPendulum-v4").unwrapped  # unwrapped: keep stepping after termination
+    obs0, _ = env.reset(seed=seed)
+    observations, terminated = [], []
+    for a in actions:
+        obs, _, term, _, _ = env.step(3.0 * a)
+        observations.append(obs)
+        terminated.append(term)
+    return obs0, np.array(observations), np.array(terminated)
+
+
+@pytest.mark.parametrize("kind", ["random", "bang_bang", "zero", "small"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_observations_match_gymnasium(pendulum, pendulum_rollout, kind, seed):
+    actions = _action_sequence(kind, np.random.default_rng(seed))
+    obs0, gym_obs, gym_term = _gym_rollout(seed, actions)
+    state = pendulum.reset_to(jnp.asarray(obs0, jnp.float32))
+    rollout = pendulum_rollout(state, jnp.asarray(actions, jnp.float32))
+    our_obs, our_term, _ = jax.device_get(rollout)
+
+    err = np.abs(our_obs - gym_obs).max(axis=1)
+    limit_active = (np.abs(gym_obs[:, 0]) > 0.99) | (np.abs(gym_obs[:, 1]) > 1.55)
+    on_limit = np.maximum.accumulate(limit_active)
+    assert err[~on_limit].max(initial=0.0) < TOL_FREE, f"max free error {err[~on_limit].max()}"
+    assert err.max() < TOL_ON_LIMIT, f"max error {err.max()}"
+    # Termination on the same step (the first one; both keep flagging afterwards).
+    assert gym_term.any(), "sequence should terminate within 100 steps"
+    assert np.argmax(our_term > 0) == np.argmax(gym_term)
+    np.testing.assert_array_equal(our_term > 0, gym_term)
+
+
+def test_truncation_at_1000_steps(pendulum):
+    assert gym.make("InvertedPendulum-v4").spec.max_episode_steps == 1000
+
+    def stabilise(state, _):
+        # A hand-tuned linear controller keeps the pole up for the whole episode.
+        x, theta, x_dot, theta_dot = state.obs
+        action = jnp.clip(jnp.array([x + 10 * theta + x_dot + theta_dot]), -1.0, 1.0)
+        state = pendulum.step(state, action)
+        return state, (state.info["terminated"], state.info["truncated"], state.done)
+
+    state = pendulum.reset(jax.random.PRNGKey(3))
+    _, (term, trunc, done) = jax.jit(lambda s: jax.lax.scan(stabilise, s, None, 1000))(state)
+    assert not term.any()
+    assert trunc[:-1].sum() == 0 and trunc[-1] == 1.0
+    assert done[-1] == 1.0 and done[:-1].sum() == 0
+
+
+def test_reset_distribution(pendulum):
+    states = jax.vmap(pendulum.reset)(jax.random.split(jax.random.PRNGKey(0), 4000))
+    obs = np.asarray(states.obs)
+    assert obs.shape == (4000, 4)
+    assert np.all(np.abs(obs) <= 0.01)
+    # U(-0.01, 0.01) per coordinate: mean 0, std 0.01/sqrt(3), independent coordinates.
+    np.testing.assert_allclose(obs.mean(0), 0.0, atol=1e-3)
+    np.testing.assert_allclose(obs.std(0), 0.01 / np.sqrt(3), rtol=0.05)
+    assert np.abs(np.corrcoef(obs.T) - np.eye(4)).max() < 0.1
+    gym_env = gym.make("InvertedPendulum-v4")
+    gym_obs = np.array([gym_env.reset(seed=s)[0] for s in range(300)])
+    assert np.all(np.abs(gym_obs) <= 0.01) and gym_obs.std() > 0.004  # same law on their side
+
+
+def test_nested_vmap_matches_single(pendulum):
+    keys = jax.random.split(jax.random.PRNGKey(1), 6).reshape(2, 3, 2)
+    actions = jnp.linspace(-1, 1, 6).reshape(2, 3, 1)
+    nested = jax.vmap(jax.vmap(lambda k, a: pendulum.step(pendulum.reset(k), a)))(keys, actions)
+    single = pendulum.step(pendulum.reset(keys[1, 2]), actions[1, 2])
+    assert nested.obs.shape == (2, 3, 4)
+    np.testing.assert_allclose(nested.obs[1, 2], single.obs, atol=1e-6)
+
+
+def test_equilibrium_and_grid(pendulum):
+    obs = jnp.array([0.3, 0.1, -0.2, 0.5])
+    np.testing.assert_allclose(pendulum.equilibrium(obs), [0.3, 0.0, -0.2, 0.0])
+    grid = np.asarray(pendulum.grid_observations())
+    assert grid.shape == (71 * 71, 4)
+    assert grid[:, 1].min() == -2.0 and grid[:, 1].max() == 2.0
+    assert grid[:, 3].min() == -2.0 and grid[:, 3].max() == 2.0
+    assert np.all(grid[:, [0, 2]] == 0.0)
+    assert len(np.unique(grid[:, 1])) == 71 and len(np.unique(grid[:, 3])) == 71
+
+
+def test_unknown_env_name_lists_valid_names():
+    import envs
+
+    with pytest.raises(ValueError, match="pendulum.*fetch_reach"):
+        envs.make("cartpole")

@@ -1,0 +1,304 @@
+"""Typed, frozen training configuration with per-env presets and start-up validation.
+
+Static fields (network sizes, step counts) shape the compiled program. Per-run fields
+(method weights, learning rates, tau, gamma) live in `RunHyperparams`, a pytree whose
+leaves are vmapped with the seeds, so SAC, SACLA and POLYC at several betas and learning
+rates are one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+ENV_NAMES = ("pendulum", "fetch_reach")
+NLF_FORMS = ("abs", "quadratic")
+LIE_ESTIMATORS = ("sample", "mean")
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the field."""
+
+
+# --------------------------------------------------------------------------------------
+# Methods are data: (w_r, w_L, w_P) weights of the shaped reward (SPEC section 2).
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    name: str  # "sac", "sacla" or "polyc"
+    beta: float
+
+    @property
+    def label(self) -> str:
+        return "sac" if self.name == "sac" else f"{self.name}:{self.beta:g}"
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        """(w_r, w_L, w_P) of r' = w_r r + w_L Loss_psi + w_P min(0, -LV)."""
+        if self.name == "sac":
+            return (1.0, 0.0, 0.0)
+        if self.name == "sacla":
+            return (1.0 - self.beta, self.beta, 0.0)
+        return (1.0 - self.beta, 0.0, self.beta)
+
+
+def parse_method(spec: str) -> Method:
+    """'sac', 'sacla:0.5', 'sacla' (beta 0.5), 'polyc:0.5' -> Method."""
+    text = spec.strip().lower()
+    name, _, beta_text = text.partition(":")
+    if name not in ("sac", "sacla", "polyc"):
+        raise ConfigError(
+            f"methods: unknown method {spec!r}; use sac, sacla:BETA or polyc:BETA, BETA in [0, 1]"
+        )
+    if name == "sac":
+        if beta_text:
+            raise ConfigError(f"methods: {spec!r}: sac takes no beta")
+        return Method("sac", 0.0)
+    try:
+        beta = float(beta_text) if beta_text else 0.5
+    except ValueError:
+        raise ConfigError(f"methods: {spec!r}: beta {beta_text!r} is not a number") from None
+    if not (0.0 <= beta <= 1.0) or math.isnan(beta):
+        raise ConfigError(f"methods: {spec!r}: beta must lie in [0, 1], got {beta}")
+    return Method(name, beta)
+
+
+def parse_methods(specs: str | list[str] | tuple[str, ...]) -> tuple[Method, ...]:
+    items = specs.split(",") if isinstance(specs, str) else list(specs)
+    items = [s for s in (i.strip() for i in items) if s]
+    if not items:
+        raise ConfigError("methods: give at least one method, e.g. sacla:0.5")
+    return tuple(parse_method(s) for s in items)
+
+
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: str = "pendulum"
+    methods: tuple[str, ...] = ("sacla:0.5",)
+    seeds: int = 1
+    seed_offset: int = 0
+    total_steps: int = 200_000
+    # SAC (SPEC section 5)
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 100
+    init_alpha: float = 1.0
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    # NLF: the authors' 2x16 tanh with lr 4e-7 barely moves in 200k steps; 64x64 tanh at
+    # 3e-4 learns a usable V (see README), and is still cheap next to the critics.
+    nlf_hidden: tuple[int, ...] = (64, 64)
+    nlf_lr: float = 3e-4
+    nlf_form: str = "abs"  # "abs": |net(x)| + eps (paper); "quadratic": ||phi(x)-phi(g)||^2 + ...
+    nlf_eps: float = 1e-3
+    # WM: diagonal Gaussian over the state change x' - x, log-std softly bounded (PETS).
+    wm_hidden: tuple[int, ...] = (64, 64)
+    wm_lr: float = 1e-3
+    wm_min_log_std: float = -10.0
+    wm_max_log_std: float = 0.5
+    # Lie derivative: "sample" draws lie_samples WM next states (the paper's estimator);
+    # "mean" uses the WM mean once (cheap variant).
+    lie_estimator: str = "sample"
+    lie_samples: int = 4
+    # Loop
+    log_every: int = 1_000
+    checkpoint_every: int = 10_000
+    eval_every: int = 10_000
+    matmul_precision: str = "highest"
+
+    # ---------------------------------------------------------------- derived
+    @property
+    def method_objs(self) -> tuple[Method, ...]:
+        return parse_methods(self.methods)
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.methods) * self.seeds
+
+    @property
+    def buffer_capacity(self) -> int:
+        return min(self.buffer_size, self.total_steps)
+
+    def runs(self) -> list[dict[str, Any]]:
+        """One row per run, method-major: index, method label, beta, seed."""
+        rows = []
+        for method in self.method_objs:
+            for s in range(self.seeds):
+                rows.append(
+                    {
+                        "run": len(rows),
+                        "method": method.label,
+                        "beta": method.beta,
+                        "seed": self.seed_offset + s,
+                    }
+                )
+        return rows
+
+    # ---------------------------------------------------------------- validation
+    def validate(self) -> Config:
+        """Raise ConfigError naming the first bad field; return self when all is well."""
+        if self.env not in ENV_NAMES:
+            raise ConfigError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENV_NAMES)}")
+        parse_methods(self.methods)
+        _int_at_least("seeds", self.seeds, 1)
+        _int_at_least("seed_offset", self.seed_offset, 0)
+        _int_at_least("total_steps", self.total_steps, 1)
+        _int_at_least("batch_size", self.batch_size, 1)
+        _int_at_least("buffer_size", self.buffer_size, 1)
+        _int_at_least("learning_starts", self.learning_starts, 1)
+        _int_at_least("lie_samples", self.lie_samples, 1)
+        for name in ("log_every", "checkpoint_every", "eval_every"):
+            _int_at_least(name, getattr(self, name), 1)
+        if self.total_steps <= self.learning_starts:
+            raise ConfigError(
+                f"total_steps: {self.total_steps} must exceed learning_starts "
+                f"({self.learning_starts}), or no gradient step is ever taken"
+            )
+        if self.batch_size > self.buffer_capacity:
+            raise ConfigError(
+                f"batch_size: {self.batch_size} exceeds the buffer capacity "
+                f"{self.buffer_capacity} (min of buffer_size and total_steps)"
+            )
+        if self.learning_starts < 1 or self.batch_size > self.total_steps:
+            raise ConfigError(f"batch_size: {self.batch_size} exceeds total_steps")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "init_alpha"):
+            _positive_float(name, getattr(self, name))
+        _in_range("gamma", self.gamma, 0.0, 1.0, include_high=False)
+        _in_range("tau", self.tau, 0.0, 1.0, include_low=False)
+        _positive_float("nlf_eps", self.nlf_eps, allow_zero=False)
+        for name in ("actor_hidden", "critic_hidden", "nlf_hidden", "wm_hidden"):
+            widths = getattr(self, name)
+            if not isinstance(widths, tuple) or not widths or not all(
+                isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths
+            ):
+                raise ConfigError(f"{name}: need a non-empty tuple of positive ints, got {widths!r}")
+        if self.nlf_form not in NLF_FORMS:
+            raise ConfigError(f"nlf_form: {self.nlf_form!r}; allowed: {', '.join(NLF_FORMS)}")
+        if self.lie_estimator not in LIE_ESTIMATORS:
+            raise ConfigError(
+                f"lie_estimator: {self.lie_estimator!r}; allowed: {', '.join(LIE_ESTIMATORS)}"
+            )
+        if not self.log_std_min < self.log_std_max:
+            raise ConfigError(
+                f"log_std_min: {self.log_std_min} must be below log_std_max {self.log_std_max}"
+            )
+        if not self.wm_min_log_std < self.wm_max_log_std:
+            raise ConfigError(
+                f"wm_min_log_std: {self.wm_min_log_std} must be below wm_max_log_std "
+                f"{self.wm_max_log_std}"
+            )
+        if self.matmul_precision not in ("default", "high", "highest"):
+            raise ConfigError(
+                f"matmul_precision: {self.matmul_precision!r}; allowed: default, high, highest"
+            )
+        return self
+
+    # ---------------------------------------------------------------- (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown config field; known: {', '.join(fields)}")
+        values = {}
+        for name, value in data.items():
+            default = fields[name].default
+            values[name] = tuple(value) if isinstance(default, tuple) else value
+        return cls(**values).validate()
+
+    def replace(self, **changes) -> Config:
+        return dataclasses.replace(self, **changes).validate()
+
+
+def _int_at_least(name: str, value: Any, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ConfigError(f"{name}: must be an integer, got {value!r}")
+    if value < low:
+        raise ConfigError(f"{name}: must be >= {low}, got {value}")
+
+
+def _positive_float(name: str, value: Any, allow_zero: bool = False) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or math.isnan(value):
+        raise ConfigError(f"{name}: must be a number, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero) or math.isinf(value):
+        raise ConfigError(f"{name}: must be a positive finite number, got {value}")
+
+
+def _in_range(name, value, low, high, include_low=True, include_high=True) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or math.isnan(value):
+        raise ConfigError(f"{name}: must be a number, got {value!r}")
+    ok_low = value >= low if include_low else value > low
+    ok_high = value <= high if include_high else value < high
+    if not (ok_low and ok_high):
+        lo, hi = ("[" if include_low else "("), ("]" if include_high else ")")
+        raise ConfigError(f"{name}: must lie in {lo}{low}, {high}{hi}, got {value}")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "pendulum": {"env": "pendulum", "total_steps": 200_000},
+    "fetch_reach": {"env": "fetch_reach", "total_steps": 320_000},
+}
+
+
+def preset(env: str, **overrides) -> Config:
+    """The paper-era defaults for `env`, with overrides, validated."""
+    if env not in PRESETS:
+        raise ConfigError(f"env: unknown environment {env!r}; valid: {', '.join(ENV_NAMES)}")
+    return Config(**{**PRESETS[env], **overrides}).validate()
+
+
+# --------------------------------------------------------------------------------------
+# Per-run hyperparameters: pytree leaves, vmapped together with the seeds.
+
+
+class RunHyperparams(NamedTuple):
+    w_r: jnp.ndarray
+    w_L: jnp.ndarray
+    w_P: jnp.ndarray
+    gamma: jnp.ndarray
+    tau: jnp.ndarray
+    actor_lr: jnp.ndarray
+    critic_lr: jnp.ndarray
+    alpha_lr: jnp.ndarray
+    nlf_lr: jnp.ndarray
+    wm_lr: jnp.ndarray
+
+
+def run_hyperparams(config: Config) -> RunHyperparams:
+    """Stacked per-run hyperparameters, method-major (matches Config.runs())."""
+    weights = [m.weights for m in config.method_objs for _ in range(config.seeds)]
+    w = jnp.asarray(weights, jnp.float32)
+    full = lambda value: jnp.full((len(weights),), value, jnp.float32)
+    return RunHyperparams(
+        w_r=w[:, 0],
+        w_L=w[:, 1],
+        w_P=w[:, 2],
+        gamma=full(config.gamma),
+        tau=full(config.tau),
+        actor_lr=full(config.actor_lr),
+        critic_lr=full(config.critic_lr),
+        alpha_lr=full(config.alpha_lr),
+        nlf_lr=full(config.nlf_lr),
+        wm_lr=full(config.wm_lr),
+    )

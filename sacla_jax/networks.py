@@ -1,0 +1,107 @@
+"""Flax modules: tanh-Gaussian actor, twin critics, neural Lyapunov function, Gaussian WM."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, x):
+        act = {"relu": nn.relu, "tanh": nn.tanh}[self.activation]
+        for width in self.hidden:
+            x = act(nn.Dense(width)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian policy; log-std clipped as in SB3/sbx."""
+
+    hidden: Sequence[int]
+    action_size: int
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs) -> distrax.Distribution:
+        h = obs
+        for width in self.hidden:
+            h = nn.relu(nn.Dense(width)(h))
+        mean = nn.Dense(self.action_size)(h)
+        log_std = jnp.clip(nn.Dense(self.action_size)(h), self.log_std_min, self.log_std_max)
+        base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
+        return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
+
+
+def deterministic_action(dist: distrax.Transformed) -> jax.Array:
+    """tanh of the Gaussian mean: the policy's deterministic action."""
+    return jnp.tanh(dist.distribution.mean())
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q networks evaluated as one batched module: q of shape (2, ...)."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs, action):
+        q_net = nn.vmap(
+            MLP,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=2,
+        )
+        return q_net(self.hidden, 1)(jnp.concatenate([obs, action], -1))[..., 0]
+
+
+class LyapunovNet(nn.Module):
+    """V_psi(x, g) > 0.
+
+    form "abs" (paper): |net(x)| + eps.
+    form "quadratic" (structural option): ||phi(x) - phi(g)||^2 + eps ||x - g||^2, which is
+    zero at g exactly and positive elsewhere.
+    """
+
+    hidden: Sequence[int]
+    form: str = "abs"
+    eps: float = 1e-3
+
+    @nn.compact
+    def __call__(self, x, g):
+        if self.form == "abs":
+            return jnp.abs(MLP(self.hidden, 1, "tanh")(x)[..., 0]) + self.eps
+        phi = MLP(self.hidden, self.hidden[-1], "tanh")
+        diff = phi(x) - phi(g)
+        return jnp.sum(diff**2, -1) + self.eps * jnp.sum((x - g) ** 2, -1)
+
+
+class WorldModel(nn.Module):
+    """Diagonal Gaussian over the next state, parameterised as the change x' - x.
+
+    The log-std is bounded softly between min_log_std and max_log_std (PETS), so the NLL
+    cannot run away by shrinking or inflating the variance without limit.
+    """
+
+    hidden: Sequence[int]
+    state_size: int
+    min_log_std: float = -10.0
+    max_log_std: float = 0.5
+
+    @nn.compact
+    def __call__(self, obs, action):
+        out = MLP(self.hidden, 2 * self.state_size)(jnp.concatenate([obs, action], -1))
+        delta_mean, raw_log_std = jnp.split(out, 2, axis=-1)
+        log_std = self.max_log_std - nn.softplus(self.max_log_std - raw_log_std)
+        log_std = self.min_log_std + nn.softplus(log_std - self.min_log_std)
+        return obs + delta_mean, log_std

@@ -1,0 +1,150 @@
+"""make_train(config) -> Trainer: all runs (methods x seeds) in one vmapped lax.scan.
+
+The scan body is: one environment step of every run, buffer insert, one gradient step.
+The global step counter is shared by the runs (they move in lockstep), so the
+`learning_starts` branch stays a real `lax.cond` under vmap. Python runs only between
+chunks, for progress, metrics and checkpoints.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from envs.wrappers import AutoReset
+from sacla_jax.buffer import Buffer, Transition, buffer_add, buffer_init, buffer_sample
+from sacla_jax.config import Config, RunHyperparams, run_hyperparams
+from sacla_jax.learner import (
+    METRIC_NAMES,
+    LearnerState,
+    init_learner,
+    make_networks,
+    make_update,
+)
+
+
+class RunState(NamedTuple):
+    learner: LearnerState
+    env_state: object  # brax State of the AutoReset-wrapped env
+    buffer: Buffer
+    key: jax.Array
+    hp: RunHyperparams
+
+
+class TrainState(NamedTuple):
+    runs: RunState  # every leaf has a leading runs axis
+    step: jax.Array  # env steps taken by each run (shared)
+
+
+STEP_METRICS = METRIC_NAMES + ("episode_return", "episode_length", "episode_done")
+
+
+class Trainer(NamedTuple):
+    config: Config
+    env: object
+    nets: object
+    init: object  # (key) -> TrainState
+    run_chunk: object  # jit (TrainState, num_steps static) -> (TrainState, metrics[T, R])
+    update: object  # the single-run gradient step, for tests and benchmarks
+
+
+def run_keys(config: Config, key: jax.Array | None = None) -> jax.Array:
+    """One key per run. A run's key depends only on its seed, so the same seed gives the
+    same run whatever the other methods and seeds trained beside it."""
+    seeds = [row["seed"] for row in config.runs()]
+    if key is not None:
+        return jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.asarray(seeds))
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+
+
+def make_train(config: Config, env=None) -> Trainer:
+    config = config.validate()
+    env = AutoReset(env if env is not None else envs.make(config.env))
+    obs_size, action_size = env.observation_size, env.action_size
+    nets = make_networks(config, obs_size, action_size)
+    equilibrium = jax.vmap(env.unwrapped.equilibrium)
+    update = make_update(nets, config, equilibrium, action_size)
+    capacity = config.buffer_capacity
+
+    def init_run(key, hp: RunHyperparams) -> RunState:
+        k_learner, k_env, k_run = jax.random.split(key, 3)
+        learner = init_learner(nets, config, k_learner, obs_size, action_size)
+        return RunState(
+            learner, env.reset(k_env), buffer_init(capacity, obs_size, action_size), k_run, hp
+        )
+
+    def init(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
+        hp = run_hyperparams(config) if hp is None else hp
+        runs = jax.vmap(init_run)(keys, hp)
+        return TrainState(runs, jnp.zeros((), jnp.int32))
+
+    def init_committed(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
+        hp = run_hyperparams(config) if hp is None else hp
+        state = jax.jit(init)(keys, hp)
+        # Fresh buffers for every leaf (the critic target starts as the critic itself): the
+        # chunk function donates its input, and a buffer may be donated only once. Built
+        # by jit, the state has the same placement as the chunk's outputs: no recompile.
+        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
+
+    def run_step(rs: RunState, step) -> tuple[RunState, dict]:
+        key, k_act, k_batch, k_update = jax.random.split(rs.key, 4)
+        obs = rs.env_state.obs
+        policy_action = nets.actor.apply(rs.learner.params.actor, obs).sample(seed=k_act)
+        random_action = jax.random.uniform(k_act, (action_size,), minval=-1.0, maxval=1.0)
+        action = jnp.where(step < config.learning_starts, random_action, policy_action)
+        env_state = env.step(rs.env_state, action)
+        info = env_state.info
+        transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
+        buffer = buffer_add(rs.buffer, transition)
+
+        def learn(learner):
+            batch = buffer_sample(buffer, k_batch, config.batch_size)
+            return update(learner, batch, rs.hp, k_update)
+
+        def wait(learner):
+            return learner, {name: jnp.zeros((), jnp.float32) for name in METRIC_NAMES}
+
+        # Gradient steps start once `learning_starts` transitions are stored (SB3).
+        learner, metrics = jax.lax.cond(step + 1 >= config.learning_starts, learn, wait, rs.learner)
+        metrics = {
+            **metrics,
+            "episode_return": info["last_return"],
+            "episode_length": info["last_length"].astype(jnp.float32),
+            "episode_done": env_state.done,
+        }
+        return RunState(learner, env_state, buffer, key, rs.hp), metrics
+
+    def scan_body(state: TrainState, _):
+        runs, metrics = jax.vmap(run_step, in_axes=(0, None))(state.runs, state.step)
+        return TrainState(runs, state.step + 1), metrics
+
+    def run_chunk(state: TrainState, num_steps: int):
+        return jax.lax.scan(scan_body, state, None, length=num_steps)
+
+    return Trainer(
+        config=config,
+        env=env,
+        nets=nets,
+        init=init_committed,
+        run_chunk=jax.jit(run_chunk, static_argnums=1, donate_argnums=0),
+        update=update,
+    )
+
+
+def summarize_chunk(metrics: dict, learning_started: bool) -> list[dict]:
+    """Per-run means over a chunk of stacked step metrics (host side)."""
+    host = jax.device_get(metrics)
+    num_runs = host["critic_loss"].shape[1]
+    rows = []
+    for r in range(num_runs):
+        row = {name: float(host[name][:, r].mean()) for name in METRIC_NAMES}
+        if not learning_started:
+            row = {name: float("nan") for name in METRIC_NAMES}
+        row["episode_return"] = float(host["episode_return"][-1, r])
+        row["episode_length"] = float(host["episode_length"][-1, r])
+        row["episodes"] = int(host["episode_done"][:, r].sum())
+        rows.append(row)
+    return rows

@@ -32,7 +32,9 @@ import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
-from mujoco.mjx._src import support as mjx_support
+from mujoco.mjx._src import forward as mjx_forward
+from mujoco.mjx._src import math as mjx_math
+from mujoco.mjx._src import solver as mjx_solver
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
@@ -94,16 +96,44 @@ def env_setup(m: mujoco.MjModel) -> dict:
     }
 
 
-def mjx_model(contacts: str = "table_plane", iterations: int = 4,
-              ls_iterations: int = 8) -> mujoco.MjModel:
-    """The original model, changed so that MJX loads it and runs it fast."""
+FROZEN_JOINTS = ("robot0:slide0", "robot0:slide1", "robot0:slide2",
+                 "robot0:head_pan_joint", "robot0:head_tilt_joint")
+
+
+def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
+              iterations: int = 4, ls_iterations: int = 8,
+              freeze=FROZEN_JOINTS) -> mujoco.MjModel:
+    """The original model, changed (here, in Python) so that MJX loads it and runs it fast.
+
+    `qpos`: the original model's qpos after setup (`env_setup`), used to place the bodies
+    of the frozen joints where the original has them.
+    """
     spec = load_spec()
+    if freeze:
+        # Joints that never move, removed: the base slides have damping 1e11 (they move
+        # < 4e-8 m in an episode); the head pan/tilt joints only carry the head, which
+        # touches nothing once mesh contacts are off, and which couples to the arm only
+        # through the torso slide (damping 1e7). Removing them also removes the 1e11
+        # damping that costs float32 MJX ~3 mm of grip_pos accuracy. The torso lift is
+        # kept: it rises ~6 mm per episode (it starts below its joint limit).
+        # The base is placed at its setup position; static bodies (the base, the head,
+        # the camera frames) are then fused into their parents: same masses and
+        # kinematics, a shallower tree for MJX.
+        base = spec.body("robot0:base_link")
+        orig = original_model()
+        adr = [orig.jnt_qposadr[orig.joint(f"robot0:slide{i}").id] for i in range(3)]
+        q = orig.qpos0 if qpos is None else qpos
+        base.pos = np.asarray(base.pos) + np.asarray(q)[adr]
+        for name in freeze:
+            spec.delete(spec.joint(name))
+        spec.compiler.fusestatic = True
+    table = spec.body("table0")
+    table.geoms[0].name = "table0:box"  # unnamed in the XML; named to find it after fusing
     if contacts == "table_plane":
-        table = spec.body("table0")
         # The table top as a plane (normal +z at z = 0.4) for the finger boxes to collide
         # with: plane-box is MJX's cheapest contact for a box; the reachable workspace
         # (goal +-0.15 around x 1.34, y 0.75) lies well inside the table's 0.5 x 0.7 top,
-        # so the box's edges and sides are never reached.
+        # so the box's edges and sides are never reached. Matches the box to < 1e-6 in C.
         top = table.add_geom()
         top.name = "table0:top"
         top.type = mujoco.mjtGeom.mjGEOM_PLANE
@@ -113,33 +143,149 @@ def mjx_model(contacts: str = "table_plane", iterations: int = 4,
         top.condim = 3  # as the table box (the MJCF default)
     m = spec.compile()
     _reset_mocap_welds(m)
+    if freeze:
+        # The constraint softness uses the inverse inertias at qpos0 (body_invweight0,
+        # dof_invweight0), which the compiler derives from the mass matrix; without the
+        # base slides the whole robot can no longer yield, and the weld would get ~10%
+        # stiffer (5e-3 m of grip_pos over a bang-bang episode). Keep the original's.
+        _copy_invweight(orig, m)
     # Contacts. The original collides every mesh. MJX cannot load plane-mesh pairs with a
     # margin, and mesh-mesh (convex) collisions are very slow in MJX. In reach, only the
-    # fingers can touch anything that matters (the table top, for goals below z ~0.42);
-    # the base rests on the floor but its slides have damping 1e11, so it never moves.
-    # So: every geom off except the finger boxes and the table top.
+    # fingers touch anything that matters: the table top, for goals below z ~0.42. (The
+    # base rests on the floor, but its slides never move; the upper arm sometimes brushes
+    # the head, which changes grip_pos by < 1e-3.) So: every geom off except the finger
+    # boxes and the table top.
     m.geom_contype[:] = 0
     m.geom_conaffinity[:] = 0
-    keep = list(FINGER_GEOMS)
-    keep.append("table0:top" if contacts == "table_plane" else None)
-    for name in keep:
-        if name is None:
-            continue
-        gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
-        if gid < 0:
-            continue
-        m.geom_contype[gid] = 1
-        m.geom_conaffinity[gid] = 1
-    if contacts == "table_box":
-        tid = int(np.nonzero(m.geom_bodyid == m.body("table0").id)[0][0])
-        m.geom_contype[tid] = 1
-        m.geom_conaffinity[tid] = 1
+    keep = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in FINGER_GEOMS]
+    if contacts == "table_plane":
+        keep.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table0:top"))
+    elif contacts == "table_box":
+        keep.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table0:box"))
+    elif contacts != "none":
+        raise ValueError(f"contacts must be 'table_plane', 'table_box' or 'none': {contacts!r}")
+    if contacts != "none":
+        m.geom_contype[keep] = 1
+        m.geom_conaffinity[keep] = 1
     # Solver: the original uses Newton with 100 iterations and tolerance 1e-8 (MuJoCo
-    # defaults). Newton converges in one or two iterations on this problem (a soft weld
-    # plus a few contacts), so a small fixed budget keeps the result and bounds the cost.
+    # defaults). Newton converges in two or three iterations here (a soft weld, a few
+    # contacts); 4 iterations match 100 to < 1e-6 m in C MuJoCo (1 does not: 0.4 m when
+    # pushing into the table). A fixed small budget bounds MJX's cost.
     m.opt.iterations = iterations
     m.opt.ls_iterations = ls_iterations
     return m
+
+
+def _copy_invweight(src: mujoco.MjModel, dst: mujoco.MjModel) -> None:
+    for b in range(dst.nbody):
+        k = mujoco.mj_name2id(src, mujoco.mjtObj.mjOBJ_BODY,
+                              mujoco.mj_id2name(dst, mujoco.mjtObj.mjOBJ_BODY, b))
+        dst.body_invweight0[b] = src.body_invweight0[k]
+    for j in range(dst.njnt):
+        k = mujoco.mj_name2id(src, mujoco.mjtObj.mjOBJ_JOINT,
+                              mujoco.mj_id2name(dst, mujoco.mjtObj.mjOBJ_JOINT, j))
+        dst.dof_invweight0[dst.jnt_dofadr[j]] = src.dof_invweight0[src.jnt_dofadr[k]]
+
+
+def map_state(m_from: mujoco.MjModel, m_to: mujoco.MjModel, qpos, qvel):
+    """qpos/qvel of `m_from` expressed for `m_to`, joint by joint (by name); joints that
+    `m_to` lacks are dropped, joints `m_from` lacks keep `m_to`'s qpos0 and zero velocity."""
+    q, v = m_to.qpos0.copy(), np.zeros(m_to.nv)
+    for j in range(m_to.njnt):
+        name = mujoco.mj_id2name(m_to, mujoco.mjtObj.mjOBJ_JOINT, j)
+        k = mujoco.mj_name2id(m_from, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if k >= 0:  # hinge / slide joints only
+            q[m_to.jnt_qposadr[j]] = qpos[m_from.jnt_qposadr[k]]
+            v[m_to.jnt_dofadr[j]] = qvel[m_from.jnt_dofadr[k]]
+    return q, v
+
+
+def _chain_mask(m: mujoco.MjModel, body_id: int) -> np.ndarray:
+    """(nv,) bool: the dofs that move `body_id` (static version of mjx support.jac's mask)."""
+    mask = np.zeros(m.nv, bool)
+    b = body_id
+    while b > 0:
+        for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+            mask[m.jnt_dofadr[j]] = True  # hinge / slide joints only in this model
+        b = m.body_parentid[b]
+    return mask
+
+
+def _point_jac(d, mask, root, point):
+    """Translational and rotational (nv, 3) Jacobians of a point on a body."""
+    offset = point - d.subtree_com[root]
+    jacp = d.cdof[:, 3:] + jnp.cross(d.cdof[:, :3], offset)
+    return jacp * mask[:, None], d.cdof[:, :3] * mask[:, None]
+
+
+def _point_jac_dot(d, mask, root, body, point):
+    """Time derivatives of `_point_jac` (as mjx support.jac_dot, hinge/slide dofs only)."""
+    offset = point - d.subtree_com[root]
+    pvel_lin = d.cvel[body][3:] - jnp.cross(offset, d.cvel[body][:3])
+    jacp = (d.cdof_dot[:, 3:] + jnp.cross(d.cdof_dot[:, :3], offset)
+            + jnp.cross(d.cdof[:, :3], pvel_lin))
+    return jacp * mask[:, None], d.cdof_dot[:, :3] * mask[:, None]
+
+
+class _WeldJdot:
+    """C MuJoCo (4.x) builds the weld's reference acceleration as
+    aref = -B J v - K I r - Jdot v, i.e. it adds the Jacobian's time derivative times the
+    velocity; MJX omits the `- Jdot v` term. Without it MJX drifts ~1-2 cm from C over an
+    episode. We add it here for the (single) weld row block, which MJX puts first in efc.
+    Verified row by row against C MuJoCo's efc_aref (position and rotation parts)."""
+
+    def __init__(self, m: mujoco.MjModel):
+        (eq,) = np.nonzero(m.eq_type == mujoco.mjtEq.mjEQ_WELD)
+        assert len(eq) == 1 and m.eq_objtype[eq[0]] == mujoco.mjtObj.mjOBJ_BODY
+        i = int(eq[0])
+        self.b1, self.b2 = int(m.eq_obj1id[i]), int(m.eq_obj2id[i])
+        self.mask1, self.mask2 = _chain_mask(m, self.b1), _chain_mask(m, self.b2)
+        self.root1, self.root2 = int(m.body_rootid[self.b1]), int(m.body_rootid[self.b2])
+        self.eq = i
+
+    def __call__(self, m, d):
+        data = m.eq_data[self.eq]
+        anchor1, anchor2, relpose, ts = data[0:3], data[3:6], data[6:10], data[10]
+        pos1 = d.xmat[self.b1] @ anchor2 + d.xpos[self.b1]
+        pos2 = d.xmat[self.b2] @ anchor1 + d.xpos[self.b2]
+        jp1, jr1 = _point_jac(d, self.mask1, self.root1, pos1)
+        jp2, jr2 = _point_jac(d, self.mask2, self.root2, pos2)
+        dp1, dr1 = _point_jac_dot(d, self.mask1, self.root1, self.b1, pos1)
+        dp2, dr2 = _point_jac_dot(d, self.mask2, self.root2, self.b2, pos2)
+        v = d.qvel
+        acc_p = (dp1 - dp2).T @ v
+        w1, w2 = jr1.T @ v, jr2.T @ v
+        a12 = (dr1 - dr2).T @ v
+        quat = mjx_math.quat_mul(d.xquat[self.b1], relpose)
+        quat1 = mjx_math.quat_inv(d.xquat[self.b2])
+        qm = mjx_math.quat_mul
+        pure = lambda x: jnp.concatenate([jnp.zeros(1, x.dtype), x])  # noqa: E731
+        # d/dt [0.5 im(quat1 (w1 - w2) quat)], with dquat1/dt = -0.5 quat1 w2 and
+        # dquat/dt = 0.5 w1 quat (world-frame angular velocities).
+        dw = pure(w1 - w2)
+        rot = 0.5 * (qm(qm(-0.5 * qm(quat1, pure(w2)), dw), quat)
+                     + qm(qm(quat1, pure(a12)), quat)
+                     + qm(qm(quat1, dw), 0.5 * qm(pure(w1), quat)))[1:]
+        jdot_v = jnp.concatenate([acc_p, rot * ts])
+        aref = d._impl.efc_aref.at[:6].add(-jdot_v)
+        return d.tree_replace({"_impl.efc_aref": aref})
+
+
+def make_step(m: mujoco.MjModel, weld_jdot: bool = True):
+    """mjx.step (forward + Euler) with C MuJoCo's weld reference term (see _WeldJdot)."""
+    fix = _WeldJdot(m) if weld_jdot else None
+
+    def step(mx, d):
+        d = mjx_forward.fwd_position(mx, d)
+        d = mjx_forward.fwd_velocity(mx, d)
+        if fix is not None:
+            d = fix(mx, d)
+        d = mjx_forward.fwd_actuation(mx, d)
+        d = mjx_forward.fwd_acceleration(mx, d)
+        d = mjx_solver.solve(mx, d)
+        return mjx_forward.euler(mx, d)
+
+    return step
 
 
 class FetchReach(Env):
@@ -148,29 +294,32 @@ class FetchReach(Env):
     max_episode_steps = MAX_EPISODE_STEPS
 
     def __init__(self, reward_type: str = "sparse", contacts: str = "table_plane",
-                 iterations: int = 4, ls_iterations: int = 8, **kwargs):
+                 iterations: int = 4, ls_iterations: int = 8, weld_jdot: bool = True,
+                 freeze=FROZEN_JOINTS, **kwargs):
         if reward_type not in ("sparse", "dense"):
             raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
         self.reward_type = reward_type
         m0 = original_model()
         setup = env_setup(m0)  # on the unmodified model: Gymnasium's exact initial state
         self.initial_gripper_xpos = setup["initial_gripper_xpos"]
-        m = mjx_model(contacts=contacts, iterations=iterations, ls_iterations=ls_iterations)
+        m = mjx_model(setup["qpos"], contacts=contacts, iterations=iterations,
+                      ls_iterations=ls_iterations, freeze=freeze)
         self.mj_model = m
         self.dt = m.opt.timestep * N_SUBSTEPS
         self._m = mjx.put_model(m)
+        self._substep = make_step(m, weld_jdot)
+        self._grip_mask = _chain_mask(m, m.body("robot0:gripper_link").id)
+        self._grip_root = int(m.body_rootid[m.body("robot0:gripper_link").id])
         self._grip_site = m.site("robot0:grip").id
         self._gripper_body = m.body("robot0:gripper_link").id
         self._finger_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in FINGER_JOINTS])
         self._finger_vadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in FINGER_JOINTS])
         d = mujoco.MjData(m)
-        d.qpos[:] = setup["qpos"]
-        d.qvel[:] = setup["qvel"]
+        d.qpos[:], d.qvel[:] = map_state(m0, m, setup["qpos"], setup["qvel"])
         d.time = setup["time"]
         mujoco.mj_forward(m, d)
         self._d0 = mjx.put_data(m, d)
-        self.initial_qpos = setup["qpos"]
-        self.initial_qvel = setup["qvel"]
+        self.initial_qpos, self.initial_qvel = d.qpos.copy(), d.qvel.copy()
         self._obs0 = self._observation(self._d0)  # (10,) at reset
 
     # -- sizes -------------------------------------------------------------------------
@@ -189,9 +338,8 @@ class FetchReach(Env):
     # -- internals ---------------------------------------------------------------------
     def _observation(self, d) -> jnp.ndarray:
         """The original's observation (10,) from a Data whose kinematics are current."""
-        m = self._m
         grip_pos = d.site_xpos[self._grip_site]
-        jacp, _ = mjx_support.jac(m, d, grip_pos, self._gripper_body)
+        jacp, _ = _point_jac(d, self._grip_mask, self._grip_root, grip_pos)
         grip_velp = (jacp.T @ d.qvel) * self.dt
         gripper_state = d.qpos[self._finger_qadr]
         gripper_vel = d.qvel[self._finger_vadr] * self.dt
@@ -227,7 +375,7 @@ class FetchReach(Env):
         mocap_quat = d.xquat[self._gripper_body] + jnp.asarray(MOCAP_QUAT)
         d = d.replace(mocap_pos=mocap_pos[None].astype(d.mocap_pos.dtype),
                       mocap_quat=mocap_quat[None].astype(d.mocap_quat.dtype))
-        d = jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, x: mjx.step(m, x), d)
+        d = jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, x: self._substep(m, x), d)
         # _step_callback: block the gripper (finger qpos -> 0), then forward kinematics.
         d = d.replace(qpos=d.qpos.at[self._finger_qadr].set(0.0))
         d = mjx.kinematics(m, d)

@@ -22,7 +22,7 @@ class AutoReset(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
-        return self._with_stats(state, state.obs, 0.0, 0, jnp.nan, 0)
+        return self._with_stats(state, state.obs, 0.0, 0, 0.0, 0)
 
     @staticmethod
     def _with_stats(state, next_obs, ep_return, ep_length, last_return, last_length):

@@ -1,0 +1,110 @@
+"""Orbax checkpoints of the FULL training state, and exported models.
+
+The state pytree is stored as a flat {key path: array} dict, so it reads back into the
+exact structure built by `make_train(config).init`, and a checkpoint of another env or
+other network sizes fails with a message that names the first mismatching entry.
+Zero-size leaves (MJX keeps some) are not stored; orbax refuses them, and their shape is
+all there is to restore. Orbax writes each step to a temporary folder and renames it
+when complete, so a killed process never leaves a half-written checkpoint behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+logging.getLogger("absl").setLevel(logging.ERROR)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt or does not match the configuration."""
+
+
+def _flat(tree) -> dict[str, jax.Array]:
+    return {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def _manager(directory: Path, max_to_keep: int | None = 3) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    return ocp.CheckpointManager(
+        directory.absolute(), options=options, item_handlers=ocp.StandardCheckpointHandler()
+    )
+
+
+def save_state(directory: Path, step: int, state, max_to_keep: int | None = 3) -> None:
+    """Save `state` as checkpoint `step` under `directory` (blocking until complete)."""
+    stored = {k: v for k, v in _flat(state).items() if np.size(v) > 0}
+    with _manager(Path(directory), max_to_keep) as mngr:
+        mngr.save(step, args=ocp.args.StandardSave(stored), force=True)
+        mngr.wait_until_finished()
+
+
+def latest_step(directory: Path) -> int | None:
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None
+    with _manager(directory) as mngr:
+        return mngr.latest_step()
+
+
+def restore_state(directory: Path, like, step: int | None = None):
+    """Restore a checkpoint into the structure of `like` (a state or its eval_shape)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"no checkpoint folder at {directory}")
+    with _manager(directory) as mngr:
+        step = mngr.latest_step() if step is None else step
+        if step is None or step not in mngr.all_steps():
+            raise CheckpointError(f"no checkpoint {'' if step is None else step} in {directory}")
+        target = _flat(like)
+        stored_like = {
+            k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in target.items() if np.size(v) > 0
+        }
+        _check_metadata(mngr, step, stored_like, directory)
+        try:
+            restored = mngr.restore(step, args=ocp.args.StandardRestore(stored_like))
+        except Exception as err:  # orbax raises many types; name the file instead
+            raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
+    leaves = [
+        restored[k] if k in restored else jnp.zeros(v.shape, v.dtype) for k, v in target.items()
+    ]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), step
+
+
+def _check_metadata(mngr, step, expected: dict, directory: Path) -> None:
+    try:
+        meta = mngr.item_metadata(step)
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
+    if meta is None:
+        raise CheckpointError(f"checkpoint {directory / str(step)} has no metadata (corrupt?)")
+    meta = dict(meta)
+    missing = sorted(set(expected) - set(meta))
+    extra = sorted(set(meta) - set(expected))
+    if missing or extra:
+        name = (missing or extra)[0]
+        raise CheckpointError(
+            f"checkpoint {directory / str(step)} does not match this configuration: entry {name} is "
+            f"{'missing' if missing else 'unexpected'} (another env or network layout?)"
+        )
+    for key, want in expected.items():
+        have = tuple(getattr(meta[key], "shape", ()))
+        if have != tuple(want.shape):
+            raise CheckpointError(
+                f"checkpoint {directory / str(step)} does not match this configuration: {key} has "
+                f"shape {have}, expected {tuple(want.shape)} (other sizes, runs or buffer?)"
+            )
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """Write JSON through a temporary file and a rename: never a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)

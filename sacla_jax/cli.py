@@ -1,0 +1,135 @@
+"""Command line: `sacla-jax train | export | evaluate | plot` (also `python -m sacla_jax`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXAMPLES = """examples:
+  sacla-jax train --env pendulum                       # SACLA beta=0.5, 1 seed, 200k steps
+  sacla-jax train --env pendulum --methods sac,sacla:0.5,sacla:1,polyc:0.5 --seeds 5 \\
+                  --steps 200000 --out runs/paper
+  sacla-jax train --resume runs/paper                  # continue exactly where it stopped
+  sacla-jax export runs/paper                          # -> runs/paper/export
+  python -c "import sacla_jax; m = sacla_jax.load('runs/paper/export', run=0); print(m.V)"
+"""
+
+
+def _train_parser(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train methods x seeds in one vmapped program",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EXAMPLES,
+    )
+    p.add_argument("--env", default="pendulum", help="pendulum or fetch_reach (default pendulum)")
+    p.add_argument(
+        "--methods",
+        default="sacla:0.5",
+        help="comma list of sac, sacla:BETA, polyc:BETA (default sacla:0.5)",
+    )
+    p.add_argument("--seeds", type=int, default=1, help="seeds per method (default 1)")
+    p.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--steps", type=int, default=None, help="env steps per run (env preset if omitted)")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/ENV-METHODS)")
+    p.add_argument("--resume", type=Path, default=None, metavar="RUN", help="continue RUN exactly")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field, e.g. --set nlf_lr=1e-3 --set lie_samples=8",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+
+
+def _parse_value(text: str):
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return text
+    return tuple(value) if isinstance(value, list) else value
+
+
+def cmd_train(args) -> int:
+    from sacla_jax.config import parse_methods, preset
+    from sacla_jax.run import train
+
+    if args.resume is not None:
+        train(None, args.resume, resume=True, progress=not args.no_progress)
+        return 0
+    overrides = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
+        overrides[field.strip()] = _parse_value(value)
+    methods = tuple(m.label for m in parse_methods(args.methods))
+    overrides.update(methods=methods, seeds=args.seeds, seed_offset=args.seed_offset)
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    try:
+        config = preset(args.env, **overrides)
+    except TypeError as err:
+        raise SystemExit(f"--set: {err}") from None
+    out = args.out or Path("runs") / f"{config.env}-{'_'.join(methods).replace(':', '')}"
+    train(config, out, overwrite=args.overwrite, progress=not args.no_progress)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from sacla_jax.export import export_run
+
+    out = export_run(args.run, args.out, args.checkpoint)
+    print(f"exported {args.run} to {out}; load it with sacla_jax.load({str(out)!r}, run=0)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="sacla-jax",
+        description="SACLA: neural Lyapunov functions learned with self-supervised RL (JAX/MJX).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EXAMPLES,
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _train_parser(sub)
+    p = sub.add_parser("export", help="write actor, NLF and WM parameters of a run")
+    p.add_argument("run", type=Path, help="run directory")
+    p.add_argument("--out", type=Path, default=None, help="export folder (default RUN/export)")
+    p.add_argument("--checkpoint", type=int, default=None, help="step to export (default latest)")
+    _add_optional_commands(sub)
+    args = parser.parse_args(argv)
+    from sacla_jax.checkpoint import CheckpointError
+    from sacla_jax.config import ConfigError
+    from sacla_jax.run import RunDirError
+
+    try:
+        return args.func(args) if hasattr(args, "func") else _dispatch(args)
+    except (ConfigError, CheckpointError, RunDirError, FileExistsError) as err:
+        print(f"sacla-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\nsacla-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _dispatch(args) -> int:
+    return {"train": cmd_train, "export": cmd_export}[args.command](args)
+
+
+def _add_optional_commands(sub) -> None:
+    """evaluate / plot live in their own modules; registered when present."""
+    try:
+        from sacla_jax import evaluate_cli
+    except ImportError:
+        return
+    evaluate_cli.register(sub)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

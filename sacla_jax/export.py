@@ -1,0 +1,102 @@
+"""Export trained models (actor, NLF, WM of every run) and load them back as callables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from sacla_jax.checkpoint import CheckpointError, restore_state, write_json_atomic
+from sacla_jax.config import Config
+from sacla_jax.learner import make_networks
+from sacla_jax.networks import deterministic_action
+from sacla_jax.trainer import make_train, run_keys
+
+
+def load_run_state(run_dir: Path, step: int | None = None):
+    """(config, trainer, TrainState, step) of a run directory's checkpoint."""
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise CheckpointError(f"{run_dir}: no config.json, so it is not a run directory")
+    config = Config.from_dict(json.loads(config_path.read_text()))
+    trainer = make_train(config)
+    like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
+    state, step = restore_state(run_dir / "checkpoints", like, step)
+    return config, trainer, state, step
+
+
+def export_run(run_dir: Path, out: Path | None = None, step: int | None = None) -> Path:
+    """Write actor, NLF and WM parameters of every run, with the config, to `out`."""
+    config, _, state, step = load_run_state(run_dir, step)
+    out = Path(out) if out is not None else Path(run_dir) / "export"
+    params = state.runs.learner.params
+    tree = {"actor": params.actor, "nlf": params.nlf, "wm": params.wm}
+    if out.exists():
+        raise FileExistsError(f"{out} exists; remove it or choose another --out")
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save((tmp / "params").absolute(), tree)
+    write_json_atomic(tmp / "config.json", config.to_dict())
+    write_json_atomic(tmp / "runs.json", config.runs())
+    write_json_atomic(tmp / "export.json", {"step": step, "format": 1})
+    tmp.rename(out)  # complete or absent, never half-written
+    return out
+
+
+class Model(NamedTuple):
+    """Callables for one exported run: policy(obs), V(obs), wm(obs, act) -> (mean, std)."""
+
+    config: Config
+    run: dict
+    policy: object
+    V: object
+    wm: object
+
+
+def load(path: Path, run: int = 0) -> Model:
+    """Load an export (or a run directory's export/) and bind run `run`'s parameters."""
+    import envs
+
+    path = Path(path)
+    if (path / "export").is_dir() and not (path / "export.json").is_file():
+        path = path / "export"
+    for name in ("config.json", "runs.json", "export.json", "params"):
+        if not (path / name).exists():
+            raise CheckpointError(f"{path}: missing {name}; not a sacla-jax export (sacla-jax export RUN)")
+    config = Config.from_dict(json.loads((path / "config.json").read_text()))
+    runs = json.loads((path / "runs.json").read_text())
+    if not 0 <= run < len(runs):
+        raise ValueError(f"run: {run} out of range; this export holds runs 0..{len(runs) - 1}")
+    env = envs.make(config.env)
+    nets = make_networks(config, env.observation_size, env.action_size)
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            tree = ckpt.restore((path / "params").absolute())
+    except Exception as err:
+        raise CheckpointError(f"{path / 'params'} is unreadable: {err}") from None
+    pick = jax.tree_util.tree_map(lambda x: jnp.asarray(x[run]), tree)
+
+    @jax.jit
+    def policy(obs):
+        return deterministic_action(nets.actor.apply(pick["actor"], obs))
+
+    @jax.jit
+    def value(obs):
+        return nets.nlf.apply(pick["nlf"], obs, env.equilibrium(obs))
+
+    @jax.jit
+    def world_model(obs, action):
+        mean, log_std = nets.wm.apply(pick["wm"], obs, action)
+        return mean, jnp.exp(log_std)
+
+    return Model(config, runs[run], policy, value, world_model)

@@ -1,0 +1,192 @@
+"""Parity of the MJX FetchReach port (envs/fetch_reach.py) with Gymnasium-Robotics'
+FetchReach-v4 (C MuJoCo), stepped side by side from the same state and goal.
+
+gymnasium-robotics 1.4.2 cannot reset under mujoco 4.x: its mujoco_utils compare joint
+types (np.int32) with `mujoco.mjtJoint` enum members, which no longer compare equal, and
+`set_joint_qpos` asserts. `patch_gymnasium_robotics()` patches that one comparison (it
+gives mujoco_utils a `mjtJoint` of plain ints); nothing else of the original is changed.
+"""
+
+import gymnasium as gym
+import gymnasium_robotics
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+from envs import fetch_reach as fr
+
+GRIP_TOL = 2e-2  # m, over a 50-step episode (issue 2)
+REWARD_EDGE = 1e-3  # rewards may differ only where |d - 0.05| < this
+
+
+@pytest.fixture(scope="module")
+def env():
+    return fr.FetchReach()
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    return {"reset": jax.jit(env.reset), "step": jax.jit(env.step)}
+
+
+@pytest.fixture(scope="module")
+def genv():
+    fr.patch_gymnasium_robotics()
+    gym.register_envs(gymnasium_robotics)
+    e = gym.make("FetchReach-v4")  # with its TimeLimit(50)
+    yield e
+    e.close()
+
+
+def _sequences():
+    rng = np.random.default_rng(0)
+    return {
+        "random": rng.uniform(-1, 1, (50, 4)),
+        "bang_bang": np.sign(rng.uniform(-1, 1, (50, 4))),
+        "zero": np.zeros((50, 4)),
+        # drives the gripper down into the table (and sideways, so friction acts)
+        "into_table": np.tile([0.3, 0.2, -1.0, 0.0], (50, 1)),
+        # out-of-range actions: both sides must clip to [-1, 1]
+        "unclipped": 3.0 * rng.uniform(-1, 1, (50, 4)),
+    }
+
+
+SEQS = _sequences()
+
+
+def test_reset_matches_original(env, fns, genv):
+    obs, _ = genv.reset(seed=0)
+    s = fns["reset"](jax.random.PRNGKey(0))
+    o = np.asarray(s.obs, np.float64)
+    u = genv.unwrapped
+    np.testing.assert_allclose(env.initial_gripper_xpos, u.initial_gripper_xpos, atol=1e-9)
+    # layout: [achieved_goal, desired_goal, grip_pos, gripper_state, grip_velp, gripper_vel]
+    np.testing.assert_allclose(o[0:3], obs["achieved_goal"], atol=1e-6)
+    np.testing.assert_allclose(o[6:9], obs["observation"][0:3], atol=1e-6)
+    np.testing.assert_allclose(o[9:11], obs["observation"][3:5], atol=1e-7)
+    np.testing.assert_allclose(o[11:14], obs["observation"][5:8], atol=1e-7)
+    np.testing.assert_allclose(o[14:16], obs["observation"][8:10], atol=1e-7)
+    np.testing.assert_allclose(o[0:3], o[6:9])
+    assert s.obs.shape == (env.observation_size,) and s.obs.dtype == jnp.float32
+    assert int(s.info["steps"]) == 0 and float(s.done) == 0.0
+    assert set(s.info) >= {"terminated", "truncated", "steps", "goal", "rng"}
+
+
+@pytest.mark.parametrize("name", list(SEQS))
+def test_episode_parity(name, fns, genv):
+    actions = SEQS[name]
+    genv.reset(seed=1)
+    s = fns["reset"](jax.random.PRNGKey(1))
+    goal = np.asarray(s.info["goal"], np.float64)
+    genv.unwrapped.goal = goal.copy()  # same goal on both sides
+    errs, zs = [], []
+    for t, a in enumerate(actions):
+        obs, r, term, trunc, _ = genv.step(a.astype(np.float32))
+        s = fns["step"](s, jnp.asarray(a, jnp.float32))
+        ours, ref = np.asarray(s.obs[6:9], np.float64), obs["observation"][0:3]
+        errs.append(np.abs(ours - ref).max())
+        zs.append((ref[2], ours[2]))
+        d_ref = np.linalg.norm(obs["achieved_goal"] - goal)
+        if abs(d_ref - fr.DISTANCE_THRESHOLD) > REWARD_EDGE:
+            assert float(s.reward) == r, (name, t, d_ref)
+        assert not term and float(s.info["terminated"]) == 0.0
+        assert bool(trunc) == (t == 49) == bool(s.info["truncated"]) == bool(s.done)
+        assert int(s.info["steps"]) == t + 1
+    print(f"{name}: max |grip_pos err| {max(errs):.2e} m, final {errs[-1]:.2e} m")
+    assert max(errs) < GRIP_TOL, (name, max(errs))
+    if name == "into_table":
+        z_ref, z_ours = np.array(zs).T
+        # fingertips rest on the table: grip site ~0.4185 (fingers 0.0385 below the body,
+        # the site 0.02); without table contact the gripper would sink far lower
+        assert z_ref.min() < 0.43 and z_ours.min() > 0.41
+
+
+def test_action_scale_is_caught(env, genv):
+    """With the action scale doubled (0.1 instead of 0.05) the bang-bang episode must break
+    the parity bound, i.e. the parity test can fail."""
+    a = SEQS["bang_bang"]
+    step2 = jax.jit(lambda st, act: _scaled_step(env, st, act, 2.0))
+    genv.reset(seed=1)
+    s = env.reset(jax.random.PRNGKey(1))
+    err = 0.0
+    for t in range(50):
+        obs, *_ = genv.step(a[t].astype(np.float32))
+        s = step2(s, jnp.asarray(a[t], jnp.float32))
+        err = max(err, np.abs(np.asarray(s.obs[6:9]) - obs["observation"][0:3]).max())
+    print(f"action scale 0.1: max |grip_pos err| {err:.2e} m")
+    assert err > GRIP_TOL, err
+
+
+def _scaled_step(env, state, action, factor):
+    old = fr.ACTION_SCALE
+    fr.ACTION_SCALE = old * factor  # read at trace time
+    try:
+        return env.step(state, action)
+    finally:
+        fr.ACTION_SCALE = old
+
+
+def test_goal_sampling(env, genv):
+    keys = jax.random.split(jax.random.PRNGKey(3), 512)
+    goals = np.asarray(jax.jit(jax.vmap(lambda k: env.reset(k).info["goal"]))(keys))
+    init = genv.unwrapped.initial_gripper_xpos
+    off = goals - init
+    assert np.all(np.abs(off) <= fr.TARGET_RANGE + 1e-6)
+    assert np.all(off.min(0) < -0.13) and np.all(off.max(0) > 0.13)  # spread across it
+    assert np.all(np.abs(off.mean(0)) < 0.02)
+    # the original's goals come from the same box
+    g = []
+    for seed in range(64):
+        genv.reset(seed=seed)
+        g.append(genv.unwrapped.goal - init)
+    assert np.all(np.abs(np.array(g)) <= fr.TARGET_RANGE + 1e-9)
+
+
+def test_reset_to_equilibrium_grid(env, fns):
+    goal = np.asarray(env.initial_gripper_xpos, np.float32) + np.array([0.05, -0.1, 0.08],
+                                                                      np.float32)
+    grid = env.grid_observations(goal, 0.15, 5)
+    assert grid.shape == (125, 16)
+    # a point of the grid: gripper 0.15 off in x, -0.075 in y, 0 in z
+    obs = grid[4 * 25 + 1 * 5 + 2]
+    s = jax.jit(env.reset_to)(obs)
+    err = np.abs(np.asarray(s.obs[6:9]) - np.asarray(obs[6:9])).max()
+    print(f"reset_to grip_pos error {err:.2e} m")
+    assert err < 5e-3
+    np.testing.assert_allclose(np.asarray(s.info["goal"]), goal, atol=1e-6)
+    assert np.abs(np.asarray(s.obs[11:16])).max() < 1e-3  # settled (velocities * dt)
+    s2 = fns["step"](s, jnp.zeros(4))  # steps on from there
+    assert np.all(np.isfinite(np.asarray(s2.obs)))
+
+    g = np.asarray(env.equilibrium(s.obs))
+    np.testing.assert_allclose(g[0:3], goal, atol=1e-6)
+    np.testing.assert_allclose(g[6:9], goal, atol=1e-6)
+    np.testing.assert_allclose(g[3:6], goal, atol=1e-6)
+    assert np.all(g[11:16] == 0.0)
+    np.testing.assert_allclose(g[9:11], np.asarray(s.obs[9:11]))
+
+    big = np.asarray(env.grid_observations(goal, 2.0, 17))
+    assert big.shape == (17 ** 3, 16)
+    np.testing.assert_allclose(big[:, 0:3], big[:, 6:9])
+    np.testing.assert_allclose(big[:, 3:6], np.broadcast_to(goal, (17 ** 3, 3)))
+    np.testing.assert_allclose(big[:, 6:9].min(0), goal - 2.0, atol=1e-5)
+    np.testing.assert_allclose(big[:, 6:9].max(0), goal + 2.0, atol=1e-5)
+    assert len(np.unique(big[:, 6])) == 17
+    assert np.all(big[:, 11:16] == 0.0)
+    gs0 = np.asarray(env.reset(jax.random.PRNGKey(0)).obs[9:11])
+    np.testing.assert_allclose(big[:, 9:11], np.broadcast_to(gs0, (17 ** 3, 2)))
+
+
+def test_nested_vmap(env, fns):
+    keys = jax.random.split(jax.random.PRNGKey(5), 6).reshape(2, 3, -1)
+    reset = jax.vmap(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(jax.vmap(env.step)))
+    s = reset(keys)
+    a = jax.random.uniform(jax.random.PRNGKey(6), (2, 3, 4), minval=-1, maxval=1)
+    s = step(s, a)
+    assert s.obs.shape == (2, 3, 16) and s.reward.shape == (2, 3)
+    # the batched result equals the single-env one
+    one = fns["step"](env.reset(keys[1, 2]), a[1, 2])
+    np.testing.assert_allclose(np.asarray(s.obs[1, 2]), np.asarray(one.obs), atol=1e-5)

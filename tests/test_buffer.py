@@ -45,8 +45,9 @@ def test_sampling_under_vmap_respects_each_runs_fill():
     bufs = jax.vmap(lambda _: buffer_init(8, 3, 1))(jnp.arange(2))
     add = jax.vmap(buffer_add)
     for i in range(3):
-        bufs = add(bufs, jax.vmap(lambda r: _transition(float(i) + 10 * r))(jnp.arange(2.0)))
-    batch = jax.vmap(buffer_sample, in_axes=(0, 0, None))(bufs, jax.random.split(jax.random.PRNGKey(0), 2), 64)
+        bufs = add(bufs, jax.vmap(lambda r, i=i: _transition(float(i) + 10 * r))(jnp.arange(2.0)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    batch = jax.vmap(buffer_sample, in_axes=(0, 0, None))(bufs, keys, 64)
     assert set(np.unique(batch.reward[0])) <= {0.0, 1.0, 2.0}
     assert set(np.unique(batch.reward[1])) <= {10.0, 11.0, 12.0}
 

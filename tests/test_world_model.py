@@ -32,7 +32,7 @@ def test_gaussian_log_prob_matches_scipy():
 
 def test_wm_nll_falls_and_one_step_error_is_small(pendulum):
     obs, act, nxt = _collect(AutoReset(pendulum), jax.random.PRNGKey(0), 6000)
-    train, test = slice(0, 5000), slice(5000, None)
+    test = slice(5000, None)  # the WM trains on the first 5000 transitions only
     wm = WorldModel((64, 64), 4)
     params = wm.init(jax.random.PRNGKey(1), obs[:1], act[:1])
     tx = optax.adam(1e-3)

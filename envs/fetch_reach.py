@@ -52,6 +52,31 @@ FINGER_GEOMS = ("robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link")
 TABLE_TOP_Z = 0.4  # table0 body at z 0.2, box half-height 0.2
 
 
+def patch_gymnasium_robotics() -> None:
+    """Let gymnasium-robotics 1.4.2 run under mujoco >= 3.17 (for the parity tests and the
+    C-loop benchmark only). Its mujoco_utils compare `model.jnt_type[i]` (an np.int32) with
+    `mujoco.mjtJoint` members (`x in (enum, enum)` / `==`), which no longer compare equal
+    to ints, so `set_joint_qpos` & co. assert. We give that module a `mujoco` whose
+    `mjtJoint` members are plain ints; everything else is the real mujoco module."""
+    import types
+
+    from gymnasium_robotics.utils import mujoco_utils
+
+    if getattr(mujoco_utils.mujoco, "_sacla_patched", False):
+        return
+
+    class _Mujoco:
+        _sacla_patched = True
+        mjtJoint = types.SimpleNamespace(**{
+            k: int(getattr(mujoco.mjtJoint, k))
+            for k in ("mjJNT_FREE", "mjJNT_BALL", "mjJNT_SLIDE", "mjJNT_HINGE")})
+
+        def __getattr__(self, name):
+            return getattr(mujoco, name)
+
+    mujoco_utils.mujoco = _Mujoco()
+
+
 def load_spec() -> mujoco.MjSpec:
     """The original reach.xml. Only the asset paths are redirected (the XML says
     meshdir="../stls/fetch", texturedir="../textures"; we keep them beside the XML)."""
@@ -101,7 +126,7 @@ FROZEN_JOINTS = ("robot0:slide0", "robot0:slide1", "robot0:slide2",
 
 
 def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
-              iterations: int = 4, ls_iterations: int = 8,
+              iterations: int = 3, ls_iterations: int = 4,
               freeze=FROZEN_JOINTS) -> mujoco.MjModel:
     """The original model, changed (here, in Python) so that MJX loads it and runs it fast.
 
@@ -167,10 +192,13 @@ def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
     if contacts != "none":
         m.geom_contype[keep] = 1
         m.geom_conaffinity[keep] = 1
-    # Solver: the original uses Newton with 100 iterations and tolerance 1e-8 (MuJoCo
-    # defaults). Newton converges in two or three iterations here (a soft weld, a few
-    # contacts); 4 iterations match 100 to < 1e-6 m in C MuJoCo (1 does not: 0.4 m when
-    # pushing into the table). A fixed small budget bounds MJX's cost.
+    # Solver: the original uses Newton with 100 iterations, 50 line-search iterations and
+    # tolerance 1e-8 (MuJoCo defaults). Newton converges in two or three iterations here
+    # (a soft weld, a joint limit, a few contacts): in C MuJoCo 3 iterations match 100
+    # to < 1e-6 m of grip_pos over our test episodes, 2 do not (2.5e-2 m when pushing into
+    # the table), 1 is far off (0.4 m). Under vmap MJX runs every lane to the iteration
+    # cap, so the cap is the cost: 3 iterations and 4 line-search steps (measured in MJX:
+    # same parity errors as 4/8, 35% faster).
     m.opt.iterations = iterations
     m.opt.ls_iterations = ls_iterations
     return m
@@ -294,7 +322,7 @@ class FetchReach(Env):
     max_episode_steps = MAX_EPISODE_STEPS
 
     def __init__(self, reward_type: str = "sparse", contacts: str = "table_plane",
-                 iterations: int = 4, ls_iterations: int = 8, weld_jdot: bool = True,
+                 iterations: int = 3, ls_iterations: int = 4, weld_jdot: bool = True,
                  freeze=FROZEN_JOINTS, **kwargs):
         if reward_type not in ("sparse", "dense"):
             raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
@@ -321,6 +349,8 @@ class FetchReach(Env):
         self._d0 = mjx.put_data(m, d)
         self.initial_qpos, self.initial_qvel = d.qpos.copy(), d.qvel.copy()
         self._obs0 = self._observation(self._d0)  # (10,) at reset
+        # grip site offset from the gripper body (world frame; the weld holds the rotation)
+        self._site_offset = np.asarray(d.site_xpos[self._grip_site] - d.xpos[self._gripper_body])
 
     # -- sizes -------------------------------------------------------------------------
     @property
@@ -389,3 +419,48 @@ class FetchReach(Env):
         info = dict(state.info, steps=steps, truncated=truncated, terminated=terminated)
         return state.replace(pipeline_state=d, obs=obs, reward=self._reward(obs10[:3], goal),
                              done=jnp.maximum(terminated, truncated), info=info)
+
+    # -- starting from a given observation (for the Lyapunov terms and the true ROA) ------
+    n_settle = 10  # env steps of settling in reset_to, as the original's setup (10 x 20)
+
+    def reset_to(self, obs: jax.Array) -> State:
+        """Start from a 16-d observation: goal = obs[3:6]; the mocap is put where the
+        gripper's grip site is at obs[6:9] (rotation [1, 0, 1, 0]) and the arm settles for
+        10 x 20 substeps from the reset state, as the original's setup brings the gripper
+        to its start. Velocities end near zero (the obs' velocities are not imposed) and
+        the finger qpos are zeroed as after every step. The returned obs is the true state."""
+        m = self._m
+        obs = jnp.asarray(obs, jnp.float32)
+        goal = obs[3:6]
+        d = self._d0
+        target = obs[6:9] - jnp.asarray(self._site_offset, jnp.float32)
+        d = d.replace(mocap_pos=target[None].astype(d.mocap_pos.dtype),
+                      mocap_quat=jnp.asarray(MOCAP_QUAT / np.linalg.norm(MOCAP_QUAT),
+                                             d.mocap_quat.dtype)[None])
+        d = jax.lax.fori_loop(0, self.n_settle * N_SUBSTEPS,
+                              lambda _, x: self._substep(m, x), d)
+        d = d.replace(qpos=d.qpos.at[self._finger_qadr].set(0.0))
+        d = mjx.com_pos(m, mjx.kinematics(m, d))
+        rng = jax.random.PRNGKey(0)
+        return self._state(d, goal, rng)
+
+    def equilibrium(self, obs: jax.Array) -> jax.Array:
+        """Goal state g for `obs`: achieved goal and grip_pos set to the desired goal,
+        velocities zero (gripper state kept)."""
+        obs = jnp.asarray(obs)
+        goal = obs[..., 3:6]
+        return (obs.at[..., 0:3].set(goal).at[..., 6:9].set(goal)
+                .at[..., 11:16].set(0.0))
+
+    def grid_observations(self, goal, half_width: float, points_per_axis: int) -> jax.Array:
+        """(n^3, 16) observations: grip positions on a regular grid of +-half_width around
+        `goal` along each axis (x slowest), goal fixed, velocities zero, gripper state as at
+        reset."""
+        goal = jnp.asarray(goal, jnp.float32)
+        ax = jnp.linspace(-half_width, half_width, points_per_axis, dtype=jnp.float32)
+        gx, gy, gz = jnp.meshgrid(ax, ax, ax, indexing="ij")
+        grip = goal + jnp.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=-1)
+        n = grip.shape[0]
+        gs = jnp.broadcast_to(jnp.asarray(self._obs0[3:5], jnp.float32), (n, 2))
+        return jnp.concatenate([grip, jnp.broadcast_to(goal, (n, 3)), grip, gs,
+                                jnp.zeros((n, 5), jnp.float32)], axis=-1)

@@ -38,8 +38,6 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
         if not config_path.is_file():
             raise RunDirError(f"--resume {out}: no config.json there, so it is not a run directory")
         saved = Config.from_dict(json.loads(config_path.read_text()))
-        if config is not None and config.total_steps > saved.total_steps:
-            saved = saved.replace(total_steps=config.total_steps)
         if (out / "summary.json").is_file() and latest_step(out / "checkpoints") == saved.total_steps:
             raise RunDirError(f"--resume {out}: the run already finished ({saved.total_steps} steps)")
         return saved

@@ -8,6 +8,7 @@ chunks, for progress, metrics and checkpoints.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -61,7 +62,17 @@ def run_keys(config: Config, key: jax.Array | None = None) -> jax.Array:
 
 
 def make_train(config: Config, env=None) -> Trainer:
+    """Build (or reuse) the trainer for `config`; the same config reuses compiled code."""
     config = config.validate()
+    return _make_train_cached(config) if env is None else _make_train(config, env)
+
+
+@functools.lru_cache(maxsize=8)
+def _make_train_cached(config: Config) -> Trainer:
+    return _make_train(config, None)
+
+
+def _make_train(config: Config, env) -> Trainer:
     env = AutoReset(env if env is not None else envs.make(config.env))
     obs_size, action_size = env.observation_size, env.action_size
     nets = make_networks(config, obs_size, action_size)

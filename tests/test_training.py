@@ -1,0 +1,121 @@
+"""The vmapped trainer: batching does not change a run, resume is exact, export round-trips."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sacla_jax.config import preset
+from sacla_jax.run import train
+from sacla_jax.trainer import make_train, run_keys
+
+TINY = dict(
+    total_steps=300,
+    learning_starts=100,
+    batch_size=32,
+    actor_hidden=(16,),
+    critic_hidden=(16,),
+    nlf_hidden=(8,),
+    wm_hidden=(8,),
+    log_every=150,
+    checkpoint_every=150,
+)
+quiet = dict(progress=False, log=lambda *a: None)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    train(config, out, **quiet)
+    return out
+
+
+def test_vmapped_run_equals_run_alone(tiny_run):
+    # tiny_run trained sac x 2 seeds and sacla:0.5 x 2 seeds in one program (compiled code
+    # reused here); train sacla:0.5 seed 1 alone and compare its final parameters.
+    from sacla_jax.export import load_run_state
+
+    _, _, together, _ = load_run_state(tiny_run)
+    alone = preset("pendulum", methods=("sacla:0.5",), seeds=1, seed_offset=1, **TINY)
+    trainer = make_train(alone)
+    state = trainer.init(run_keys(alone))
+    for _ in range(2):
+        state, _ = trainer.run_chunk(state, 150)
+    pick = lambda tree, i: jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[i], tree))
+    together_params = together.runs.learner.params
+    for a, b in zip(pick(together_params, 3), pick(state.runs.learner.params, 0), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    # and the methods really differ: the shaped reward is not ignored
+    sac_seed1, sacla_seed1 = pick(together_params.actor, 1)[0], pick(together_params.actor, 3)[0]
+    assert not np.allclose(sac_seed1, sacla_seed1)
+
+
+def test_run_directory_contents(tiny_run):
+    rows = [json.loads(line) for line in (tiny_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [150] * 4 + [300] * 4
+    assert [r["method"] for r in rows[:4]] == ["sac", "sac", "sacla:0.5", "sacla:0.5"]
+    assert [r["seed"] for r in rows[:4]] == [0, 1, 0, 1]
+    keys = ("episode_return", "critic_loss", "actor_loss", "nlf_loss", "wm_loss", "alpha", "mean_v",
+            "neg_lie_share", "beta", "run")
+    for key in keys:
+        assert all(np.isfinite(r[key]) for r in rows), key
+    assert (tiny_run / "summary.json").is_file() and (tiny_run / "config.json").is_file()
+    assert sorted(p.name for p in (tiny_run / "checkpoints").iterdir() if p.name.isdigit()) == ["150", "300"]
+
+
+def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
+    # An interruption after the step-150 checkpoint: the later checkpoint and summary
+    # never got written, and metrics.jsonl has rows past the checkpoint to discard.
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    shutil.rmtree(copy / "checkpoints" / "300")
+    (copy / "summary.json").unlink()
+    train(None, copy, resume=True, **quiet)
+    assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
+def test_finished_run_is_not_overwritten(tiny_run):
+    from sacla_jax.run import RunDirError
+
+    config = preset("pendulum", **TINY)
+    with pytest.raises(RunDirError, match="finished run.*--overwrite"):
+        train(config, tiny_run, **quiet)
+    with pytest.raises(RunDirError, match="already finished"):
+        train(None, tiny_run, resume=True, **quiet)
+
+
+def test_export_and_load_round_trip(tiny_run, tmp_path):
+    import sacla_jax
+    from sacla_jax.export import export_run, load_run_state
+    from sacla_jax.networks import deterministic_action
+
+    out = export_run(tiny_run, tmp_path / "export")
+    model = sacla_jax.load(out, run=3)
+    assert model.run == {"run": 3, "method": "sacla:0.5", "beta": 0.5, "seed": 1}
+    obs = jnp.array([[0.0, 0.1, 0.0, -0.2], [0.0, -0.05, 0.3, 0.1]])
+    config, trainer, state, step = load_run_state(tiny_run)
+    assert step == 300
+    actor = jax.tree_util.tree_map(lambda x: x[3], state.runs.learner.params.actor)
+    expected = deterministic_action(trainer.nets.actor.apply(actor, obs))
+    np.testing.assert_allclose(model.policy(obs), expected, atol=1e-6)
+    assert np.all(np.asarray(model.V(obs)) > 0)
+    mean, std = model.wm(obs, jnp.zeros((2, 1)))
+    assert mean.shape == (2, 4) and np.all(np.asarray(std) > 0)
+    with pytest.raises(FileExistsError):
+        export_run(tiny_run, out)
+    with pytest.raises(ValueError, match="run: 9 out of range"):
+        sacla_jax.load(out, run=9)
+
+
+def test_mismatched_checkpoint_names_the_entry(tiny_run, tmp_path):
+    from sacla_jax.checkpoint import CheckpointError, restore_state
+
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **{**TINY, "critic_hidden": (32,)})
+    trainer = make_train(config)
+    like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
+    with pytest.raises(CheckpointError, match=r"critic.*shape \(4, 2, 16\).*expected \(4, 2, 32\)"):
+        restore_state(tiny_run / "checkpoints", like)

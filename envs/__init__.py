@@ -4,12 +4,10 @@
 (`reset(rng) -> State`, `step(state, action) -> State`), actions in [-1, 1].
 """
 
-import os as _os
+from sacla_jax.xla_flags import set_default_xla_flags as _set_default_xla_flags
 
-# jaxlib 0.10's CPU fusion emitters make MJX kinematics on deep trees ~1000x slower.
-# Set the flag before jax is imported, unless the user chose their own XLA_FLAGS.
-if "XLA_FLAGS" not in _os.environ:
-    _os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
+# Before jax starts its backends: see sacla_jax/xla_flags.py.
+_set_default_xla_flags()
 
 from envs.registry import ENV_NAMES, make  # noqa: E402
 

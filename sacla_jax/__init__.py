@@ -1,11 +1,9 @@
 """sacla-jax: SACLA (neural Lyapunov functions with self-supervised RL) in JAX/Flax on MJX."""
 
-import os as _os
+from sacla_jax.xla_flags import set_default_xla_flags as _set_default_xla_flags
 
-# jaxlib 0.10's CPU fusion emitters make MJX kinematics on deep trees ~1000x slower; set the
-# flag before jax starts, unless the user chose their own XLA_FLAGS (see envs/__init__.py).
-if "XLA_FLAGS" not in _os.environ:
-    _os.environ["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"
+# Before jax starts its backends: see sacla_jax/xla_flags.py.
+_set_default_xla_flags()
 
 
 def load(path, run: int = 0):

@@ -120,6 +120,8 @@ class Config:
     checkpoint_every: int = 10_000
     eval_every: int = 10_000
     matmul_precision: str = "highest"
+    # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
+    max_devices: int = 0
 
     # ---------------------------------------------------------------- derived
     @property
@@ -162,6 +164,7 @@ class Config:
         _int_at_least("buffer_size", self.buffer_size, 1)
         _int_at_least("learning_starts", self.learning_starts, 1)
         _int_at_least("lie_samples", self.lie_samples, 1)
+        _int_at_least("max_devices", self.max_devices, 0)
         for name in ("log_every", "checkpoint_every", "eval_every"):
             _int_at_least(name, getattr(self, name), 1)
         if self.total_steps <= self.learning_starts:

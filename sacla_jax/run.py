@@ -136,7 +136,7 @@ def train(
             n = min(config.log_every, config.total_steps - step)
             t0 = time.perf_counter()
             state, metrics = trainer.run_chunk(state, n)
-            rows = summarize_chunk(metrics, learning_started=step + n >= config.learning_starts)
+            rows = summarize_chunk(metrics, step + n >= config.learning_starts, len(runs))
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
             step += n

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec
 
 import envs
 from envs.wrappers import AutoReset
@@ -25,6 +26,7 @@ from sacla_jax.learner import (
     make_networks,
     make_update,
 )
+from sacla_jax.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
 
 
 class RunState(NamedTuple):
@@ -47,6 +49,8 @@ class Trainer(NamedTuple):
     config: Config
     env: object
     nets: object
+    mesh: object  # 1-D "runs" mesh the state is sharded over
+    num_padded: int  # runs actually computed (>= config.num_runs, a multiple of the mesh)
     init: object  # (key) -> TrainState
     run_chunk: object  # jit (TrainState, num_steps static) -> (TrainState, metrics[T, R])
     update: object  # the single-run gradient step, for tests and benchmarks
@@ -92,13 +96,23 @@ def _make_train(config: Config, env) -> Trainer:
         runs = jax.vmap(init_run)(keys, hp)
         return TrainState(runs, jnp.zeros((), jnp.int32))
 
-    def init_committed(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
+    mesh = runs_mesh(config.num_runs, config.max_devices)
+    num_padded = padded_runs(config.num_runs, mesh)
+
+    def state_shardings(state_shape):
+        return TrainState(
+            runs=jax.tree_util.tree_map(lambda _: runs_sharding(mesh), state_shape.runs),
+            step=replicated(mesh),
+        )
+
+    def init_sharded(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
         hp = run_hyperparams(config) if hp is None else hp
-        state = jax.jit(init)(keys, hp)
-        # Fresh buffers for every leaf (the critic target starts as the critic itself): the
-        # chunk function donates its input, and a buffer may be donated only once. Built
-        # by jit, the state has the same placement as the chunk's outputs: no recompile.
-        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
+        keys, hp = pad_runs((keys, hp), num_padded)
+        shardings = state_shardings(jax.eval_shape(init, keys, hp))
+        # Built by jit with the chunk's shardings: every leaf gets its own buffer (the
+        # chunk donates its input) and the same placement as the chunk's outputs, so the
+        # chunk compiles once.
+        return jax.jit(init, out_shardings=shardings)(keys, hp)
 
     def run_step(rs: RunState, step) -> tuple[RunState, dict]:
         key, k_act, k_batch, k_update = jax.random.split(rs.key, 4)
@@ -135,20 +149,32 @@ def _make_train(config: Config, env) -> Trainer:
     def run_chunk(state: TrainState, num_steps: int):
         return jax.lax.scan(scan_body, state, None, length=num_steps)
 
+    state_shape = jax.eval_shape(init_sharded, run_keys(config))
+    chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
+    jit_chunk = jax.jit(
+        run_chunk,
+        static_argnums=1,
+        donate_argnums=0,
+        in_shardings=(chunk_shardings[0],),
+        out_shardings=chunk_shardings,
+    )
+
     return Trainer(
         config=config,
         env=env,
         nets=nets,
-        init=init_committed,
-        run_chunk=jax.jit(run_chunk, static_argnums=1, donate_argnums=0),
+        mesh=mesh,
+        num_padded=num_padded,
+        init=init_sharded,
+        run_chunk=jit_chunk,
         update=update,
     )
 
 
-def summarize_chunk(metrics: dict, learning_started: bool) -> list[dict]:
-    """Per-run means over a chunk of stacked step metrics (host side)."""
+def summarize_chunk(metrics: dict, learning_started: bool, num_runs: int) -> list[dict]:
+    """Per-run means over a chunk of stacked step metrics [T, R] (host side); padding
+    runs beyond num_runs are dropped."""
     host = jax.device_get(metrics)
-    num_runs = host["critic_loss"].shape[1]
     rows = []
     for r in range(num_runs):
         row = {name: float(host[name][:, r].mean()) for name in METRIC_NAMES}

@@ -1,0 +1,174 @@
+"""`make bench`: env steps/s, and full training-step throughput, compile time, peak memory.
+
+The full step is what training runs: env step of every run + buffer insert + one
+gradient step (NLF, WM, critics, actor, temperature, targets). Throughput is run-steps/s
+(env steps summed over runs), the median of several timed chunks after compilation.
+"Floor" = the step's FLOPs (XLA cost analysis) at this machine's measured float32 matmul
+peak; the bench prints the achieved fraction of it.
+
+  python -m sacla_jax.bench                        # both envs, 1 and 20 runs
+  python -m sacla_jax.bench --envs pendulum --runs 1,20,80,320 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs  # noqa: F401  (XLA flags before jax starts)
+from sacla_jax.config import preset
+from sacla_jax.trainer import make_train, run_keys
+
+
+def matmul_peak_flops(n: int = 1024 if jax.default_backend() == "cpu" else 8192, reps: int = 20) -> float:
+    """Measured float32 matmul FLOP/s of one device (median of reps)."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f(a).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times)
+
+
+def peak_memory_bytes() -> int:
+    """Peak device memory on accelerators, peak resident set size on the CPU."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        return int(stats.get("peak_bytes_in_use", 0))
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def bench_env(name: str, batch_sizes=(1, 16, 64, 256), steps: int = 200) -> list[dict]:
+    env = envs.make(name)
+    rows = []
+    for batch in batch_sizes:
+
+        def rollout(states, key, batch=batch):
+            def body(s, k):
+                action = jax.random.uniform(k, (batch, env.action_size), minval=-1, maxval=1)
+                return jax.vmap(env.step)(s, action), None
+
+            return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
+
+        f = jax.jit(rollout)
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(states, jax.random.PRNGKey(1)))
+        compile_s = time.perf_counter() - t0
+        times = []
+        for i in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(states, jax.random.PRNGKey(i)))
+            times.append(time.perf_counter() - t0)
+        rate = batch * steps / statistics.median(times)
+        rows.append({"env": name, "batch": batch, "steps_per_s": rate, "compile_s": compile_s})
+    return rows
+
+
+def update_flops(trainer, state) -> float:
+    """FLOPs of one run's gradient step (XLA cost analysis; loops would hide them)."""
+    from sacla_jax.buffer import buffer_sample
+
+    one = jax.tree_util.tree_map(lambda x: x[0], state.runs)
+    batch = buffer_sample(one.buffer, one.key, trainer.config.batch_size)
+    compiled = jax.jit(trainer.update).lower(one.learner, batch, one.hp, one.key).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", 0.0))
+
+
+def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float) -> dict:
+    seeds = max(1, num_runs // 4) if num_runs % 4 == 0 else num_runs
+    methods = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5") if num_runs % 4 == 0 else ("sacla:0.5",)
+    config = preset(name, methods=methods, seeds=seeds, total_steps=10 * chunk * (chunks + 2))
+    trainer = make_train(config)
+    state = trainer.init(run_keys(config))
+    t0 = time.perf_counter()
+    compiled = trainer.run_chunk.lower(state, chunk).compile()
+    compile_s = time.perf_counter() - t0
+    flops_per_run_step = update_flops(trainer, state)
+    # One untimed chunk first: past learning_starts, every timed step has its gradient step.
+    state, _ = compiled(state)
+    times = []
+    for _ in range(chunks):
+        t0 = time.perf_counter()
+        state, _ = compiled(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    rate = num_runs * chunk / statistics.median(times)
+    devices = trainer.mesh.devices.size
+    floor_rate = peak * devices / flops_per_run_step if flops_per_run_step else float("nan")
+    return {
+        "env": name,
+        "runs": num_runs,
+        "devices": devices,
+        "run_steps_per_s": rate,
+        "per_run_steps_per_s": rate / num_runs,
+        "compile_s": compile_s,
+        "gflop_per_run_step": flops_per_run_step / 1e9,
+        "floor_run_steps_per_s": floor_rate,
+        "fraction_of_floor": rate / floor_rate if flops_per_run_step else float("nan"),
+        "peak_memory_mb": peak_memory_bytes() / 2**20,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--envs", default="pendulum,fetch_reach")
+    parser.add_argument("--runs", default="1,20")
+    parser.add_argument("--env-batches", default="1,16,64,256")
+    parser.add_argument("--chunk", type=int, default=200, help="steps per timed chunk")
+    parser.add_argument("--chunks", type=int, default=5, help="timed chunks (median reported)")
+    parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
+    parser.add_argument("--skip-env", action="store_true")
+    parser.add_argument("--json", default=None, help="also write the rows to this file")
+    args = parser.parse_args(argv)
+    jax.config.update("jax_default_matmul_precision", args.precision)
+    names = [n for n in args.envs.split(",") if n]
+    device = jax.devices()[0]
+    print(f"# sacla-jax bench on {device.platform}: {device.device_kind}, {len(jax.devices())} device(s), "
+          f"{platform.processor() or platform.machine()}, matmul precision {args.precision}")
+    peak = matmul_peak_flops()
+    print(f"measured float32 matmul peak: {peak / 1e9:,.0f} GFLOP/s per device")
+    out = {"device": device.device_kind, "platform": device.platform, "matmul_peak_gflops": peak / 1e9}
+
+    if not args.skip_env:
+        print("\n| env | batch | env steps/s | compile s |\n| --- | ---: | ---: | ---: |")
+        out["env"] = []
+        for name in names:
+            for row in bench_env(name, tuple(int(b) for b in args.env_batches.split(","))):
+                out["env"].append(row)
+                print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
+
+    print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
+          "| peak MB |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    out["train"] = []
+    for name in names:
+        for num_runs in (int(r) for r in args.runs.split(",")):
+            row = bench_training(name, num_runs, args.chunk, args.chunks, peak)
+            out["train"].append(row)
+            print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
+                  f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
+                  f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
+                  f"{row['fraction_of_floor']:.0%} | {row['peak_memory_mb']:,.0f} |", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,296 @@
+"""`sacla-jax evaluate RUN` (ROA three ways -> roa.json, roa_points.npz) and `sacla-jax plot RUN`.
+
+roa.json holds, per run, the ROA % of every estimator (and the sublevel-set share) on
+every point set, and per method the mean and std over seeds (sample std, ddof=1; 0 for
+one seed). roa_points.npz holds the per-point arrays the figures are drawn from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sacla_jax.config import ConfigError
+
+ARROW_POINTS = 8  # Fetch arrow figure: 8^3 = 512 points, as in the paper's Fig. 1
+STD_NOTE = "sample std over seeds (ddof=1); 0 when a method has one seed"
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="ROA % of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
+    )
+    p.add_argument("run", type=Path, help="run directory")
+    p.add_argument(
+        "--points", type=int, default=None, help="grid points per axis (default: pendulum 71, fetch 17)"
+    )
+    p.add_argument(
+        "--box",
+        type=float,
+        default=None,
+        help="half width of the test box (default 2; fetch also reports the 0.15 goal box)",
+    )
+    p.add_argument(
+        "--estimators",
+        default="wm_sample,wm_mean,true",
+        help="comma list of wm_sample, wm_mean, true (default all three)",
+    )
+    p.add_argument("--checkpoint", type=int, default=None, metavar="STEP", help="step (default latest)")
+    p.add_argument(
+        "--samples", type=int, default=None, metavar="K", help="WM draws per point (default lie_samples)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="key for the WM draws and the episode (default 0)")
+    p.add_argument("--surface-samples", type=int, default=100, help="WM draws per step for Fig. 4")
+    p.add_argument("--surface-steps", type=int, default=None, help="episode steps for Fig. 4 (default 100)")
+    p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
+    p.set_defaults(func=cmd_evaluate)
+
+    q = sub.add_parser("plot", help="draw the paper's figures from RUN/roa.json -> RUN/figures/")
+    q.add_argument("run", type=Path, help="run directory (run `sacla-jax evaluate RUN` first)")
+    q.add_argument("--out", type=Path, default=None, help="figure folder (default RUN/figures)")
+    q.add_argument(
+        "--estimator", default="wm_sample", help="estimator that colours Fig. 1 and 2 (default wm_sample)"
+    )
+    q.set_defaults(func=cmd_plot)
+
+
+# --------------------------------------------------------------------------------------
+
+
+def _positive_int(flag: str, value, low: int = 1) -> None:
+    if value is not None and value < low:
+        raise ConfigError(f"{flag}: must be an integer >= {low}, got {value}")
+
+
+def validate_args(args) -> tuple[str, ...]:
+    """Check the flags before anything is loaded; return the estimators."""
+    from sacla_jax.roa import ESTIMATORS, check_estimators
+
+    run = Path(args.run)
+    if not (run / "config.json").is_file():
+        raise ConfigError(f"RUN: {run} has no config.json, so it is not a run directory")
+    _positive_int("--points", args.points, 2)
+    if args.box is not None and not (math.isfinite(args.box) and args.box > 0):
+        raise ConfigError(f"--box: half width must be a positive finite number, got {args.box}")
+    try:
+        estimators = check_estimators(args.estimators)
+    except ConfigError:
+        raise ConfigError(
+            f"--estimators: {args.estimators!r}; give a comma list of {', '.join(ESTIMATORS)}"
+        ) from None
+    _positive_int("--samples", args.samples)
+    _positive_int("--surface-samples", args.surface_samples)
+    _positive_int("--surface-steps", args.surface_steps)
+    if args.checkpoint is not None:
+        steps = checkpoint_steps(run)
+        if args.checkpoint not in steps:
+            have = ", ".join(map(str, steps)) or "none"
+            raise ConfigError(f"--checkpoint: no checkpoint at step {args.checkpoint} in {run}; have: {have}")
+    return estimators
+
+
+def checkpoint_steps(run: Path) -> list[int]:
+    folder = Path(run) / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summarize(rows: list[dict], keys: list[str]) -> dict:
+    """{method: {seeds, key: {mean, std}}} in the order methods first appear."""
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        entry = {"seeds": [r["seed"] for r in mine], "beta": mine[0].get("beta")}
+        for key in keys:
+            vals = np.array([np.nan if r.get(key) is None else r[key] for r in mine], float)
+            vals = vals[np.isfinite(vals)]
+            if vals.size == 0:
+                entry[key] = {"mean": None, "std": None}
+                continue
+            std = float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+            entry[key] = {"mean": float(vals.mean()), "std": std}
+        out[method] = entry
+    return out
+
+
+def evaluate_run(
+    run_dir: Path,
+    points_per_axis=None,
+    box=None,
+    estimators=("wm_sample", "wm_mean", "true"),
+    checkpoint=None,
+    num_samples=None,
+    seed: int = 0,
+    surface_samples: int = 100,
+    surface_steps: int | None = None,
+    surface: bool = True,
+    log=print,
+) -> dict:
+    """Evaluate every run of `run_dir`; write roa.json and roa_points.npz; return roa.json."""
+    import jax
+
+    from sacla_jax import roa
+    from sacla_jax.checkpoint import write_json_atomic
+    from sacla_jax.export import load_run_state
+
+    run_dir = Path(run_dir)
+    config, trainer, state, step = load_run_state(run_dir, checkpoint)
+    jax.config.update("jax_default_matmul_precision", config.matmul_precision)
+    env, nets = trainer.env.unwrapped, trainer.nets
+    params = state.runs.learner.params
+    runs = config.runs()
+    num_samples = config.lie_samples if num_samples is None else num_samples
+    key = jax.random.PRNGKey(seed)
+    sets = roa.default_point_sets(config.env, env, box, points_per_axis)
+    figure_sets = {}
+    if config.env == "fetch_reach":
+        figure_sets["arrows"] = (sets[""][0], roa.grid_points(config.env, env, sets[""][0], ARROW_POINTS))
+    log(
+        f"evaluating {len(runs)} run(s) of {run_dir} at step {step}: "
+        f"{', '.join(estimators)}, K={num_samples} (compiling first)..."
+    )
+    rows = [dict(r) for r in runs]
+    arrays: dict[str, np.ndarray] = {}
+    point_sets = {}
+    scalar_keys = []
+    for i, (suffix, (half, pts)) in enumerate({**sets, **figure_sets}.items()):
+        fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
+        res = jax.device_get(fn(params, jax.random.fold_in(key, i)))
+        sfx = f"_{suffix}" if suffix else ""
+        arrays[f"points{sfx}"] = np.asarray(pts)
+        for name, val in res.items():
+            if name.startswith(roa.SCALAR_PREFIXES):
+                continue
+            arrays[f"{name}{sfx}"] = np.asarray(val)
+        if suffix in figure_sets:
+            continue
+        n_axis = points_per_axis or roa.DEFAULT_GRIDS[config.env][1]
+        info = {"box": half, "points_per_axis": n_axis, "n": int(pts.shape[0])}
+        if config.env == "fetch_reach":
+            info["goal"] = roa.fetch_goal(env).tolist()
+        point_sets[suffix or "main"] = info
+        for name in roa.scalar_keys(res):
+            scalar_keys.append(f"{name}{sfx}")
+            for r, row in enumerate(rows):
+                row[f"{name}{sfx}"] = _finite_or_none(res[name][r])
+        if "reach_error" in res:
+            for r, row in enumerate(rows):
+                row[f"reach_error_max{sfx}"] = float(np.max(res["reach_error"][r]))
+
+    if surface:
+        first = {}
+        for row in runs:
+            first.setdefault(row["method"], row["run"])
+        idx = np.array(list(first.values()))
+        steps = surface_steps or min(int(getattr(env, "max_episode_steps", 100)), 100)
+        surf = roa.make_value_surface(env, nets, num_samples=surface_samples, steps=steps)
+        sub = jax.tree_util.tree_map(lambda x: x[idx], params)
+        keys = jax.random.split(jax.random.fold_in(key, 1000), len(idx))
+        out = jax.device_get(jax.jit(jax.vmap(surf))(sub, keys))
+        for name, val in out.items():
+            arrays[f"surface_{name}"] = np.asarray(val)
+        arrays["surface_run"] = idx
+        arrays["surface_method"] = np.array(list(first))
+
+    arrays["run_method"] = np.array([r["method"] for r in runs])
+    arrays["run_seed"] = np.array([r["seed"] for r in runs])
+    keep = [k for k in scalar_keys if not k.startswith("level_")] + [
+        k for k in scalar_keys if k.startswith("level_")
+    ]
+    result = {
+        "run_dir": str(run_dir),
+        "env": config.env,
+        "step": int(step),
+        "estimators": list(estimators),
+        "num_samples": int(num_samples),
+        "seed": int(seed),
+        "point_sets": point_sets,
+        "units": "roa_* and sublevel_* in % of the test points; level_* is the sublevel value c "
+        "(null: every point decreases)",
+        "std": STD_NOTE,
+        "runs": rows,
+        "methods": summarize(rows, keep),
+    }
+    tmp = run_dir / "roa_points.tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(run_dir / "roa_points.npz")
+    write_json_atomic(run_dir / "roa.json", result)
+    return result
+
+
+def format_table(result: dict) -> str:
+    """One table per point set: method, seeds, ROA % of each estimator, sublevel true."""
+    lines = []
+    for set_name, info in result["point_sets"].items():
+        sfx = "" if set_name == "main" else f"_{set_name}"
+        cols = [f"roa_{e}{sfx}" for e in result["estimators"]]
+        if "true" in result["estimators"]:
+            cols.append(f"sublevel_true{sfx}")
+        head = f"{result['env']} step {result['step']}, {set_name} box +-{info['box']:g} ({info['n']} points)"
+        lines.append(head)
+        widths = [14, 6] + [17] * len(cols)
+        names = ["method", "seeds"] + [c.removesuffix(sfx) for c in cols]
+        lines.append("".join(n.ljust(w) for n, w in zip(names, widths, strict=True)))
+        for method, entry in result["methods"].items():
+            cells = [method, str(len(entry["seeds"]))]
+            for c in cols:
+                stat = entry.get(c, {"mean": None})
+                cells.append("-" if stat["mean"] is None else f"{stat['mean']:.2f} +- {stat['std']:.2f}")
+            lines.append("".join(s.ljust(w) for s, w in zip(cells, widths, strict=True)))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def cmd_evaluate(args) -> int:
+    estimators = validate_args(args)
+    result = evaluate_run(
+        args.run,
+        points_per_axis=args.points,
+        box=args.box,
+        estimators=estimators,
+        checkpoint=args.checkpoint,
+        num_samples=args.samples,
+        seed=args.seed,
+        surface_samples=args.surface_samples,
+        surface_steps=args.surface_steps,
+        surface=not args.no_surface,
+        log=lambda *a: print(*a, file=sys.stderr),
+    )
+    print(format_table(result))
+    print(f"wrote {Path(args.run) / 'roa.json'} and {Path(args.run) / 'roa_points.npz'}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from sacla_jax import plots
+    from sacla_jax.roa import ESTIMATORS
+
+    run = Path(args.run)
+    if not (run / "runs.json").is_file():
+        raise ConfigError(f"RUN: {run} has no runs.json, so it is not a run directory")
+    if args.estimator not in ESTIMATORS:
+        raise ConfigError(f"--estimator: {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    paths = plots.plot_run(run, args.out, estimator=args.estimator, log=print)
+    if not paths:
+        raise ConfigError(
+            f"RUN: nothing to plot in {run}: no roa.json and no roa_* rows in metrics.jsonl; "
+            f"run `sacla-jax evaluate {run}` first"
+        )
+    for path in paths:
+        print(path)
+    return 0
+
+
+def load_json(path: Path):
+    return json.loads(Path(path).read_text())

@@ -1,0 +1,367 @@
+"""Region of attraction (SPEC section 4): pure, jittable, vmappable over runs.
+
+ROA % (paper eq. 7) = share of test points whose Lie derivative is negative, with the
+policy's deterministic action tanh(mean). Three estimators side by side:
+
+  wm_sample  LV(x) = mean_k V(x~'_k, g) - V(x, g), x~'_k ~ f_xi(x, u), K draws (the paper's)
+  wm_mean    LV(x) = V(mu_xi(x, u), g) - V(x, g)
+  true       LV(x) = V(x1, g0) - V(x0, g0), x0 = env.reset_to(x).obs, x1 = env.step(...).obs
+
+with g = equilibrium(x). For the pendulum x0 == x. For Fetch, reset_to moves the arm to the
+grid point and lets it settle; points the arm cannot reach (most of the +-2 box) start
+where the arm ends up, so the true estimator is measured from the state the simulator is
+really in (`true_start`, and `reach_error` = ||x0 - x|| per point, are returned).
+
+Beyond the paper, the classical estimate: the largest c such that every test point with
+V < c decreases strictly, reported as the share of test points with V < c (a volume
+fraction of the box, in %). Points at the equilibrium itself (||x - g|| <= eq_tol) cannot
+decrease and are left out of the condition. A non-finite LV counts as not decreasing.
+
+The core, `roa_core`, takes plain callables, so it is tested without MJX or Flax;
+`make_roa_evaluator` binds it to an env and the Flax networks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sacla_jax import lyapunov
+from sacla_jax.config import ConfigError
+from sacla_jax.networks import deterministic_action
+
+ESTIMATORS = ("wm_sample", "wm_mean", "true")
+# Default test points: (half width of the box, points per axis), SPEC section 4.
+DEFAULT_GRIDS = {"pendulum": (2.0, 71), "fetch_reach": (2.0, 17)}
+FETCH_GOAL_BOX = 0.15  # goal = initial gripper position + U(-0.15, 0.15)^3
+EQ_TOL = 1e-6
+
+
+# --------------------------------------------------------------------------------------
+# Core
+
+
+def check_estimators(estimators: Sequence[str] | str) -> tuple[str, ...]:
+    items = estimators.split(",") if isinstance(estimators, str) else list(estimators)
+    items = tuple(dict.fromkeys(s.strip() for s in items if s.strip()))
+    if not items:
+        raise ConfigError(f"estimators: give at least one of {', '.join(ESTIMATORS)}")
+    for name in items:
+        if name not in ESTIMATORS:
+            raise ConfigError(f"estimators: unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    return items
+
+
+def sublevel_share(v, lie, excluded=None):
+    """(share in %, level c) of the largest sublevel set {V < c} whose points all decrease.
+
+    c = min V over the points that do not decrease (LV >= 0 or not finite), excluding
+    `excluded` ones; c = +inf when every point decreases. The share counts ALL points
+    with V < c.
+    """
+    v = jnp.asarray(v)
+    lie = jnp.asarray(lie)
+    bad = ~(lie < 0)  # NaN counts as not decreasing
+    if excluded is not None:
+        bad = bad & ~excluded
+    level = jnp.min(jnp.where(bad, v, jnp.inf))
+    share = 100.0 * jnp.mean((v < level).astype(jnp.float32))
+    return share, level
+
+
+def roa_share(lie):
+    """Paper eq. 7 in %: share of points with LV < 0 (NaN counts as not negative)."""
+    return 100.0 * jnp.mean((lie < 0).astype(jnp.float32))
+
+
+def roa_core(
+    points,
+    key,
+    *,
+    policy: Callable,
+    v_fn: Callable,
+    goal_fn: Callable,
+    wm: Callable | None = None,
+    true_step: Callable | None = None,
+    true_transition: Callable | None = None,
+    estimators: Sequence[str] = ESTIMATORS,
+    num_samples: int = 4,
+    eq_tol: float = EQ_TOL,
+) -> dict:
+    """Evaluate the ROA at `points` (n, d) with batched callables.
+
+    policy(x) -> u; v_fn(x, g) -> V (n,); goal_fn(x) -> g; wm(x, u) -> (mean, log_std);
+    true_step(x, u) -> x' (start = the point itself) or true_transition(x) -> (x0, x1)
+    (the simulator's actual start state and its next state under the policy).
+
+    Returns, per estimator e: roa_e (%), sublevel_e (%), level_e, lie_e (n,); and
+    v (n,), action (n, a), plus wm_mean / wm_std (n, d) when a WM estimator runs and
+    true_start / true_next / reach_error when "true" runs.
+    """
+    estimators = check_estimators(estimators)
+    x = jnp.asarray(points)
+    g = goal_fn(x)
+    u = policy(x)
+    v = v_fn(x, g)
+    excluded = jnp.linalg.norm(x - g, axis=-1) <= eq_tol
+    out = {"v": v, "action": u}
+    if {"wm_sample", "wm_mean"} & set(estimators):
+        if wm is None:
+            raise ValueError("roa_core: the WM estimators need wm(x, u)")
+        mean, log_std = wm(x, u)
+        out["wm_mean"], out["wm_std"] = mean, jnp.exp(log_std)
+    lies = {}
+    if "wm_sample" in estimators:
+        draws = lyapunov.sample_next_states(mean, log_std, key, num_samples, "sample")
+        lies["wm_sample"] = lyapunov.lie_derivative(v_fn, x, g, draws)
+    if "wm_mean" in estimators:
+        lies["wm_mean"] = v_fn(mean, g) - v
+    if "true" in estimators:
+        if true_transition is None:
+            if true_step is None:
+                raise ValueError("roa_core: the true estimator needs true_step or true_transition")
+            x0, x1 = x, true_step(x, u)
+        else:
+            x0, x1 = true_transition(x)
+        g0 = goal_fn(x0)
+        v0 = v_fn(x0, g0)
+        lies["true"] = v_fn(x1, g0) - v0
+        out.update(true_start=x0, true_next=x1, reach_error=jnp.linalg.norm(x0 - x, axis=-1))
+        out["v_true_start"] = v0
+    for name in estimators:
+        lie = lies[name]
+        out[f"lie_{name}"] = lie
+        out[f"roa_{name}"] = roa_share(lie)
+        v_here = out["v_true_start"] if name == "true" else v
+        out[f"sublevel_{name}"], out[f"level_{name}"] = sublevel_share(v_here, lie, excluded)
+    return out
+
+
+SCALAR_PREFIXES = ("roa_", "sublevel_", "level_")
+
+
+def scalar_keys(result: dict) -> list[str]:
+    return [k for k in result if k.startswith(SCALAR_PREFIXES)]
+
+
+# --------------------------------------------------------------------------------------
+# Test points
+
+
+def _check_grid(box, points_per_axis) -> None:
+    if isinstance(points_per_axis, bool) or not isinstance(points_per_axis, int | np.integer):
+        raise ConfigError(f"points: points per axis must be an integer, got {points_per_axis!r}")
+    if points_per_axis < 2:
+        raise ConfigError(f"points: need at least 2 points per axis, got {points_per_axis}")
+    if isinstance(box, bool) or not isinstance(box, int | float | np.floating | np.integer):
+        raise ConfigError(f"box: half width must be a number, got {box!r}")
+    if not math.isfinite(box) or box <= 0:
+        raise ConfigError(f"box: half width must be a positive finite number, got {box}")
+
+
+def env_name_of(env) -> str:
+    raw = getattr(env, "unwrapped", env)
+    name = type(raw).__name__
+    return {"InvertedPendulum": "pendulum", "FetchReach": "fetch_reach"}.get(name, name)
+
+
+def fetch_goal(env) -> np.ndarray:
+    """The fixed goal of the Fetch ROA grid: the centre of the goal distribution, i.e. the
+    initial gripper position (goals are drawn as that + U(-0.15, 0.15)^3)."""
+    return np.asarray(getattr(env, "unwrapped", env).initial_gripper_xpos, np.float32)
+
+
+def grid_points(env_name: str, env, box: float | None = None, points_per_axis: int | None = None):
+    """Regular grid of test points (n, d). pendulum: (theta, theta_dot) in [-box, box]^2,
+    cart at rest at 0 (71 x 71, box 2); fetch_reach: gripper positions within +-box of the
+    fixed goal (17^3, box 2), velocities zero."""
+    if env_name not in DEFAULT_GRIDS:
+        raise ConfigError(f"env: no ROA grid for {env_name!r}; known: {', '.join(DEFAULT_GRIDS)}")
+    default_box, default_n = DEFAULT_GRIDS[env_name]
+    box = default_box if box is None else box
+    points_per_axis = default_n if points_per_axis is None else points_per_axis
+    _check_grid(box, points_per_axis)
+    raw = getattr(env, "unwrapped", env)
+    if env_name == "pendulum":
+        return raw.grid_observations(half_width=float(box), points_per_axis=int(points_per_axis))
+    return raw.grid_observations(fetch_goal(raw), float(box), int(points_per_axis))
+
+
+def default_point_sets(env_name: str, env, box=None, points_per_axis=None) -> dict:
+    """{suffix: (box, points)}: the main grid under suffix "", and for Fetch (unless a box
+    is given) the +-0.15 goal box under "goalbox"."""
+    main = grid_points(env_name, env, box, points_per_axis)
+    sets = {"": (DEFAULT_GRIDS[env_name][0] if box is None else float(box), main)}
+    if env_name == "fetch_reach" and box is None:
+        sets["goalbox"] = (FETCH_GOAL_BOX, grid_points(env_name, env, FETCH_GOAL_BOX, points_per_axis))
+    return sets
+
+
+# --------------------------------------------------------------------------------------
+# Binding to an env and the Flax networks
+
+
+def _env(env_name_or_env):
+    if isinstance(env_name_or_env, str):
+        import envs
+
+        return envs.make(env_name_or_env)
+    return getattr(env_name_or_env, "unwrapped", env_name_or_env)
+
+
+def bind(env, nets, params):
+    """Batched callables (policy, v_fn, goal_fn, wm, true_transition) of one run's params."""
+    goal_fn = jax.vmap(env.equilibrium)
+
+    def policy(x):
+        return deterministic_action(nets.actor.apply(params.actor, x))
+
+    def v_fn(x, g):
+        return nets.nlf.apply(params.nlf, x, g)
+
+    def wm(x, u):
+        return nets.wm.apply(params.wm, x, u)
+
+    def true_transition(x):
+        start = jax.vmap(env.reset_to)(x)
+        x0 = start.obs
+        nxt = jax.vmap(env.step)(start, policy(x0))
+        return x0, nxt.obs
+
+    return policy, v_fn, goal_fn, wm, true_transition
+
+
+def make_roa_evaluator(
+    env_name_or_env,
+    nets,
+    points,
+    estimators: Sequence[str] = ESTIMATORS,
+    num_samples: int = 4,
+    eq_tol: float = EQ_TOL,
+):
+    """evaluate(params, key) -> roa_core's dict for ONE run's Params (pure; jit / vmap it)."""
+    env = _env(env_name_or_env)
+    estimators = check_estimators(estimators)
+    if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+        raise ConfigError(f"samples: need an integer >= 1, got {num_samples!r}")
+    points = jnp.asarray(points, jnp.float32)
+
+    def evaluate(params, key):
+        policy, v_fn, goal_fn, wm, true_transition = bind(env, nets, params)
+        return roa_core(
+            points,
+            key,
+            policy=policy,
+            v_fn=v_fn,
+            goal_fn=goal_fn,
+            wm=wm,
+            true_transition=true_transition,
+            estimators=estimators,
+            num_samples=num_samples,
+            eq_tol=eq_tol,
+        )
+
+    return evaluate
+
+
+def make_batched_evaluator(env_name_or_env, nets, points, scalars_only=False, **kwargs):
+    """jit(f(params_batched, key)): the evaluator vmapped over the leading runs axis."""
+    evaluate = make_roa_evaluator(env_name_or_env, nets, points, **kwargs)
+
+    def batched(params, key):
+        num_runs = jax.tree_util.tree_leaves(params)[0].shape[0]
+        out = jax.vmap(evaluate)(params, jax.random.split(key, num_runs))
+        if scalars_only:
+            out = {k: out[k] for k in scalar_keys(out) if not k.startswith("level_")}
+        return out
+
+    return jax.jit(batched)
+
+
+def make_training_eval(config, env, nets, estimators: Sequence[str] = ESTIMATORS, num_samples=None):
+    """f(params_batched, key) -> {name: (R,) array}, for the in-training ROA evaluation.
+
+    Keys: roa_wm_sample, roa_wm_mean, roa_true, sublevel_wm_sample, sublevel_wm_mean,
+    sublevel_true (all in %), on the env's default grid; for Fetch also the same with the
+    suffix _goalbox (the +-0.15 goal box). K = config.lie_samples unless given. Jitted
+    once; call it between chunks with state.runs.learner.params.
+    """
+    env = _env(env)
+    name = config.env
+    num_samples = config.lie_samples if num_samples is None else num_samples
+    sets = default_point_sets(name, env)
+    fns = {
+        suffix: make_batched_evaluator(
+            env, nets, pts, scalars_only=True, estimators=estimators, num_samples=num_samples
+        )
+        for suffix, (_, pts) in sets.items()
+    }
+
+    def training_eval(params_batched, key):
+        out = {}
+        for i, (suffix, fn) in enumerate(fns.items()):
+            res = fn(params_batched, jax.random.fold_in(key, i))
+            out.update({(f"{k}_{suffix}" if suffix else k): val for k, val in res.items()})
+        return out
+
+    return training_eval
+
+
+# --------------------------------------------------------------------------------------
+# Lyapunov value surface M over one episode (paper section "Visualizing Lyapunov Value
+# Evolution", eq. pdf)
+
+
+def make_value_surface(env_name_or_env, nets, num_samples: int = 100, steps: int = 50):
+    """surface(params, key) -> dict over one episode of `steps` steps from env.reset(key):
+
+    v_samples (T, N) = V(x~'_i, g_t) for N WM draws x~'_i ~ f_xi(x_t, u_t), log_density
+    (T, N) = log P(x~'_i | mu_t, sigma_t) (product of the per-dimension normals),
+    v_true (T,) = V(x_{t+1}, g_t) along the true trajectory, log_density_true (T,) its WM
+    log density, v_wm_mean (T,), alive (T,)
+    (1 until the episode ends; the sim keeps stepping after, those steps are masked).
+    """
+    env = _env(env_name_or_env)
+
+    def surface(params, key):
+        policy, v_fn, goal_fn, wm, _ = bind(env, nets, params)
+        k_reset, k_draw = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(carry, k):
+            s, alive = carry
+            x = s.obs[None]
+            u = policy(x)
+            g = goal_fn(x)
+            mean, log_std = wm(x, u)
+            std = jnp.exp(log_std)
+            draws = mean + std * jax.random.normal(k, (num_samples, mean.shape[-1]))
+            v_samples = v_fn(draws, jnp.broadcast_to(g, draws.shape))
+            def log_p(y):
+                z = (y - mean) / std
+                return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), -1)
+
+            log_density = log_p(draws)
+            nxt = env.step(s, u[0])
+            v_true = v_fn(nxt.obs[None], g)[0]
+            out = {
+                "v_samples": v_samples,
+                "log_density": log_density,
+                "v_true": v_true,
+                "log_density_true": log_p(nxt.obs[None])[0],
+                "v_wm_mean": v_fn(mean, g)[0],
+                "v_start": v_fn(x, g)[0],
+                "alive": alive,
+            }
+            alive = alive * (1.0 - nxt.done)
+            return (nxt, alive), out
+
+        keys = jax.random.split(k_draw, steps)
+        _, out = jax.lax.scan(body, (state, jnp.ones((), jnp.float32)), keys)
+        return out
+
+    return surface

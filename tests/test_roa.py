@@ -1,0 +1,317 @@
+"""ROA evaluation: analytic cases for the core, the grids, and the CLI on a tiny real run."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (XLA flags first)
+from sacla_jax import roa
+from sacla_jax.config import ConfigError
+
+# --------------------------------------------------------------------------------------
+# Core on hand-made systems (no MJX, no Flax)
+
+
+def box_grid(n, half=1.0):
+    ax = jnp.linspace(-half, half, n)
+    a, b = jnp.meshgrid(ax, ax, indexing="ij")
+    return jnp.stack([a.ravel(), b.ravel()], -1)
+
+
+def quadratic_v(x, g):
+    return jnp.sum((x - g) ** 2, -1)
+
+
+def zero_goal(x):
+    return jnp.zeros_like(x)
+
+
+# x' = x + u, u = K x with K = diag(-0.5, 1): x' = diag(0.5, 2) x. With V = |x|^2,
+# LV = -0.75 x1^2 + 3 x2^2 < 0  <=>  |x2| < 0.5 |x1|: a quarter of the square's area.
+K_GAIN = jnp.array([-0.5, 1.0])
+
+
+def linear_policy(x):
+    return x * K_GAIN
+
+
+def linear_step(x, u):
+    return x + u
+
+
+def exact_wm(x, u):
+    return linear_step(x, u), jnp.full_like(x, -20.0)
+
+
+def run_core(points, estimators=roa.ESTIMATORS, wm=exact_wm, step=linear_step, policy=linear_policy, **kw):
+    return roa.roa_core(
+        points,
+        jax.random.PRNGKey(0),
+        policy=policy,
+        v_fn=quadratic_v,
+        goal_fn=zero_goal,
+        wm=wm,
+        true_step=step,
+        estimators=estimators,
+        **kw,
+    )
+
+
+def test_linear_system_gives_the_analytic_share():
+    points = box_grid(200)  # even: no point on the boundary |x2| = 0.5 |x1|
+    out = run_core(points, estimators=("true",))
+    x = np.asarray(points)
+    exact = 100.0 * np.mean(-0.75 * x[:, 0] ** 2 + 3 * x[:, 1] ** 2 < 0)
+    assert float(out["roa_true"]) == pytest.approx(exact, abs=1e-4)
+    assert float(out["roa_true"]) == pytest.approx(25.0, abs=1.0)  # area fraction k/2, k = 0.5
+    np.testing.assert_allclose(out["lie_true"], -0.75 * x[:, 0] ** 2 + 3 * x[:, 1] ** 2, atol=1e-5)
+
+
+def test_three_estimators_agree_when_the_wm_is_exact():
+    out = run_core(box_grid(60), num_samples=8)
+    for name in ("wm_sample", "wm_mean"):
+        np.testing.assert_allclose(out[f"lie_{name}"], out["lie_true"], atol=1e-5)
+        assert float(out[f"roa_{name}"]) == float(out["roa_true"])
+    assert out["v"].shape == (3600,) and out["action"].shape == (3600, 2)
+
+
+def test_a_biased_or_noisy_wm_disagrees_with_the_truth():
+    biased = lambda x, u: (linear_step(x, u) * 0.1, jnp.full_like(x, -20.0))  # everything contracts
+    out = run_core(box_grid(60), wm=biased)
+    assert float(out["roa_wm_mean"]) > 99.0 and float(out["roa_true"]) < 30.0
+    noisy = lambda x, u: (linear_step(x, u), jnp.full_like(x, 1.0))  # std e: E V(x~') = V(mu) + 2 e^2
+    out = run_core(box_grid(60), wm=noisy, num_samples=64)
+    assert float(out["roa_wm_sample"]) < float(out["roa_wm_mean"]) - 10.0
+
+
+def test_sublevel_share_on_a_hand_made_case():
+    v = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    share, level = roa.sublevel_share(v, jnp.array([-1.0, -1.0, 0.5, -1.0, -1.0]))
+    assert float(level) == 3.0 and float(share) == pytest.approx(40.0)
+    share, level = roa.sublevel_share(v, jnp.array([-1.0, jnp.nan, -1.0, -1.0, -1.0]))  # NaN: bad
+    assert float(level) == 2.0 and float(share) == pytest.approx(20.0)
+    share, level = roa.sublevel_share(v, -jnp.ones(5))
+    assert math.isinf(float(level)) and float(share) == pytest.approx(100.0)
+    share, _ = roa.sublevel_share(v, jnp.array([0.0, -1, 1, -1, -1]), jnp.array([True, 0, 0, 0, 0]))
+    assert float(share) == pytest.approx(40.0)  # the equilibrium (V=1, LV=0) is left out
+
+
+def test_sublevel_on_a_system_whose_roa_is_the_unit_disc():
+    # x' = |x|^2 x: V = |x|^2 decreases exactly inside the unit disc; in [-2, 2]^2 that is
+    # pi / 16 of the box. The grid (odd) holds the origin, where LV = 0: it must be left out.
+    points = box_grid(201, 2.0)
+    policy = lambda x: jnp.zeros_like(x)
+    step = lambda x, u: jnp.sum(x**2, -1, keepdims=True) * x
+    out = run_core(points, estimators=("true",), step=step, policy=policy)
+    disc = 100.0 * np.mean(np.sum(np.asarray(points) ** 2, -1) < 1.0)
+    assert float(out["sublevel_true"]) == pytest.approx(disc, abs=1e-4)
+    assert float(out["sublevel_true"]) == pytest.approx(100 * math.pi / 16, abs=0.5)
+    assert float(out["level_true"]) == pytest.approx(1.0, abs=0.03)
+    kept = run_core(points, estimators=("true",), step=step, policy=policy, eq_tol=-1.0)
+    assert float(kept["sublevel_true"]) == 0.0  # with the origin counted, nothing is certified
+
+
+def test_core_is_vmappable_over_parameters():
+    def evaluate(gain, key):
+        return roa.roa_core(box_grid(20), key, policy=lambda x: x * gain, v_fn=quadratic_v,
+                            goal_fn=zero_goal, wm=exact_wm, true_step=linear_step)
+
+    gains = jnp.array([[-0.5, 1.0], [-0.5, -0.5]])  # the second contracts everywhere
+    out = jax.vmap(evaluate)(gains, jax.random.split(jax.random.PRNGKey(1), 2))
+    assert out["roa_true"].shape == (2,)
+    assert float(out["roa_true"][1]) == 100.0 and float(out["roa_true"][0]) < 40.0
+
+
+def test_unknown_estimator_is_rejected():
+    with pytest.raises(ConfigError, match="estimators"):
+        roa.check_estimators("wm_sample,magic")
+    assert roa.check_estimators(" true, wm_mean ") == ("true", "wm_mean")
+
+
+# --------------------------------------------------------------------------------------
+# Grids
+
+
+def test_pendulum_grid_shape_and_bounds(pendulum):
+    pts = np.asarray(roa.grid_points("pendulum", pendulum))
+    assert pts.shape == (71 * 71, 4)
+    for col in (1, 3):
+        assert pts[:, col].min() == pytest.approx(-2.0) and pts[:, col].max() == pytest.approx(2.0)
+        assert len(np.unique(pts[:, col])) == 71
+    assert np.all(pts[:, [0, 2]] == 0.0)
+    small = np.asarray(roa.grid_points("pendulum", pendulum, box=0.5, points_per_axis=5))
+    assert small.shape == (25, 4) and np.abs(small).max() == pytest.approx(0.5)
+    sets = roa.default_point_sets("pendulum", pendulum)
+    assert list(sets) == [""] and sets[""][0] == 2.0
+
+
+@pytest.mark.parametrize(
+    "box, n, flag", [(0.0, 5, "box"), (-1.0, 5, "box"), (float("nan"), 5, "box"), (1.0, 1, "points"),
+                     (1.0, 0, "points"), (1.0, 2.5, "points")]
+)
+def test_grid_rejects_nonsense(pendulum, box, n, flag):
+    with pytest.raises(ConfigError, match=flag):
+        roa.grid_points("pendulum", pendulum, box=box, points_per_axis=n)
+
+
+@pytest.mark.slow
+def test_fetch_grids():
+    env = envs.make("fetch_reach")
+    sets = roa.default_point_sets("fetch_reach", env)
+    goal = np.asarray(env.initial_gripper_xpos)
+    for suffix, half in (("", 2.0), ("goalbox", 0.15)):
+        box, pts = sets[suffix]
+        pts = np.asarray(pts)
+        assert box == half and pts.shape == (17**3, 16)
+        np.testing.assert_allclose(pts[:, 3:6], np.broadcast_to(goal, (17**3, 3)), atol=1e-6)
+        off = pts[:, 6:9] - goal
+        assert np.abs(off).max() == pytest.approx(half, rel=1e-5)
+        np.testing.assert_array_equal(pts[:, 0:3], pts[:, 6:9])
+        assert np.all(pts[:, 11:] == 0.0)
+
+
+# --------------------------------------------------------------------------------------
+# On a tiny real run: CLI evaluate, the in-training evaluation, and the true estimator
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from sacla_jax.config import preset
+    from sacla_jax.run import train
+
+    out = tmp_path_factory.mktemp("roa") / "run"
+    config = preset(
+        "pendulum", total_steps=300, learning_starts=100, batch_size=32, actor_hidden=(16,),
+        critic_hidden=(16,), nlf_hidden=(8,), wm_hidden=(8,), log_every=150, checkpoint_every=150,
+        methods=("sac", "sacla:0.5"), seeds=2,
+    )
+    train(config, out, progress=False, log=lambda *a: None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_run):
+    from sacla_jax.cli import main
+
+    rc = main(["evaluate", str(tiny_run), "--surface-steps", "6", "--surface-samples", "8"])
+    assert rc == 0
+    return tiny_run
+
+
+def test_cli_evaluate_writes_roa_json(evaluated, capsys):
+    result = json.loads((evaluated / "roa.json").read_text())
+    assert result["env"] == "pendulum" and result["step"] == 300
+    assert result["point_sets"]["main"] == {"box": 2.0, "points_per_axis": 71, "n": 5041}
+    keys = ["roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true"]
+    assert [r["method"] for r in result["runs"]] == ["sac", "sac", "sacla:0.5", "sacla:0.5"]
+    for row in result["runs"]:
+        for key in keys:
+            assert 0.0 <= row[key] <= 100.0
+    for method in ("sac", "sacla:0.5"):
+        entry = result["methods"][method]
+        assert entry["seeds"] == [0, 1]
+        vals = [r["roa_true"] for r in result["runs"] if r["method"] == method]
+        assert entry["roa_true"]["mean"] == pytest.approx(np.mean(vals))
+        assert entry["roa_true"]["std"] == pytest.approx(np.std(vals, ddof=1))
+        for key in keys:
+            assert set(entry[key]) == {"mean", "std"}
+    data = np.load(evaluated / "roa_points.npz")
+    assert data["points"].shape == (5041, 4)
+    for name in ("lie_wm_sample", "lie_wm_mean", "lie_true", "v"):
+        assert data[name].shape == (4, 5041)
+    lie = data["lie_true"]
+    for r, row in enumerate(result["runs"]):
+        assert row["roa_true"] == pytest.approx(100 * np.mean(lie[r] < 0), abs=1e-3)
+    assert data["surface_v_samples"].shape == (2, 6, 8)
+    assert list(data["surface_method"]) == ["sac", "sacla:0.5"]
+
+
+def test_training_eval_matches_the_cli(evaluated):
+    # WM estimators only: the true one costs another ~30 s MJX compile on this CPU; its
+    # code path is the CLI's, checked against C MuJoCo below.
+    from sacla_jax.export import load_run_state
+
+    config, trainer, state, _ = load_run_state(evaluated)
+    params = state.runs.learner.params
+    f = roa.make_training_eval(config, trainer.env, trainer.nets, estimators=("wm_sample", "wm_mean"))
+    out = jax.device_get(f(params, jax.random.PRNGKey(0)))
+    assert set(out) == {"roa_wm_sample", "roa_wm_mean", "sublevel_wm_sample", "sublevel_wm_mean"}
+    result = json.loads((evaluated / "roa.json").read_text())
+    assert out["roa_wm_mean"].shape == (4,)
+    for r, row in enumerate(result["runs"]):
+        # deterministic estimator: the same numbers as the CLI on the same grid
+        assert float(out["roa_wm_mean"][r]) == pytest.approx(row["roa_wm_mean"], abs=1e-3)
+        assert float(out["sublevel_wm_mean"][r]) == pytest.approx(row["sublevel_wm_mean"], abs=1e-3)
+        assert 0.0 <= float(out["roa_wm_sample"][r]) <= 100.0
+
+
+def test_true_estimator_against_c_mujoco(evaluated, pendulum):
+    """The true LV of run 2 at a few grid points, by hand: set the state in C MuJoCo, apply
+    the deterministic action tanh(mean) (x3), two RK4 steps, V(x') - V(x)."""
+    import mujoco
+
+    from sacla_jax.export import load_run_state
+    from sacla_jax.networks import deterministic_action
+
+    _, trainer, state, _ = load_run_state(evaluated)
+    run = jax.tree_util.tree_map(lambda x: x[2], state.runs.learner.params)
+    nets = trainer.nets
+    data = np.load(evaluated / "roa_points.npz")
+    m = pendulum.mj_model
+    d = mujoco.MjData(m)
+    for i in (0, 1234, 2520, 3333, 5040):
+        x = data["points"][i]
+        d.qpos[:], d.qvel[:] = x[:2], x[2:]
+        u = np.asarray(deterministic_action(nets.actor.apply(run.actor, jnp.asarray(x))))
+        d.ctrl[:] = 3.0 * u
+        mujoco.mj_step(m, d, nstep=2)
+        x1 = np.concatenate([d.qpos, d.qvel]).astype(np.float32)
+        g = pendulum.equilibrium(jnp.asarray(x))
+        lie = nets.nlf.apply(run.nlf, jnp.asarray(x1), g) - nets.nlf.apply(run.nlf, jnp.asarray(x), g)
+        assert float(lie) == pytest.approx(float(data["lie_true"][2, i]), rel=1e-3, abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--points", "0"], "--points"),
+        (["--points", "-3"], "--points"),
+        (["--points", "1"], "--points"),
+        (["--box", "0"], "--box"),
+        (["--box", "-2"], "--box"),
+        (["--box", "nan"], "--box"),
+        (["--estimators", "wm_sample,oracle"], "--estimators"),
+        (["--estimators", ","], "--estimators"),
+        (["--checkpoint", "999"], "--checkpoint"),
+        (["--samples", "0"], "--samples"),
+    ],
+)
+def test_cli_rejects_nonsense(tiny_run, capsys, argv, flag):
+    from sacla_jax.cli import main
+
+    assert main(["evaluate", str(tiny_run), *argv]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "error" in err
+
+
+def test_cli_rejects_a_folder_that_is_not_a_run(tmp_path, capsys):
+    from sacla_jax.cli import main
+
+    assert main(["evaluate", str(tmp_path)]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+def test_cli_plot_on_the_evaluated_run(evaluated, tmp_path, capsys):
+    from sacla_jax.cli import main
+
+    assert main(["plot", str(evaluated), "--out", str(tmp_path / "figs")]) == 0
+    names = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert "fig2_pendulum_phase.png" in names
+    assert "fig5_lie_wm_sample_vs_true.png" in names
+    assert "fig4_value_surface_sacla_0.5.png" in names
+    for p in (tmp_path / "figs").iterdir():
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 2000

@@ -30,8 +30,15 @@ class InvertedPendulum(Env):
     # and velocity are not part of the task, so g keeps them from the state itself.
     equilibrium_columns = (1, 3)
 
-    def __init__(self):
+    def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4):
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+        # The only constraints are the two joint limits: Newton is exact in one step without
+        # an active limit and, measured against Gymnasium over the parity sequences, gives
+        # the same states with 2 iterations and 4 line-search steps as with the defaults
+        # (100 / 50) when a limit is active (1 iteration does not). On a GPU every solver
+        # loop iteration costs a device-to-host sync: the defaults made one env step ~10 ms.
+        self.mj_model.opt.iterations = solver_iterations
+        self.mj_model.opt.ls_iterations = ls_iterations
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
 

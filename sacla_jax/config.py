@@ -119,6 +119,9 @@ class Config:
     log_every: int = 1_000
     checkpoint_every: int = 10_000
     eval_every: int = 10_000
+    # In-training ROA estimators (SPEC section 4). Fetch's true estimator settles the arm
+    # for every grid point, too slow to repeat during training on a CPU.
+    eval_estimators: tuple[str, ...] = ("wm_sample", "wm_mean", "true")
     matmul_precision: str = "highest"
     # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
     max_devices: int = 0
@@ -205,6 +208,11 @@ class Config:
                 f"wm_min_log_std: {self.wm_min_log_std} must be below wm_max_log_std "
                 f"{self.wm_max_log_std}"
             )
+        unknown = [e for e in self.eval_estimators if e not in ("wm_sample", "wm_mean", "true")]
+        if unknown or not isinstance(self.eval_estimators, tuple):
+            raise ConfigError(
+                f"eval_estimators: {self.eval_estimators!r}; allowed: a tuple of wm_sample, wm_mean, true"
+            )
         if self.matmul_precision not in ("default", "high", "highest"):
             raise ConfigError(
                 f"matmul_precision: {self.matmul_precision!r}; allowed: default, high, highest"
@@ -260,7 +268,11 @@ def _in_range(name, value, low, high, include_low=True, include_high=True) -> No
 
 PRESETS: dict[str, dict[str, Any]] = {
     "pendulum": {"env": "pendulum", "total_steps": 200_000},
-    "fetch_reach": {"env": "fetch_reach", "total_steps": 320_000},
+    "fetch_reach": {
+        "env": "fetch_reach",
+        "total_steps": 320_000,
+        "eval_estimators": ("wm_sample", "wm_mean"),
+    },
 }
 
 

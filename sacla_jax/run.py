@@ -98,6 +98,22 @@ def _hms(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
+def _make_eval(config: Config, trainer):
+    """(state, step) -> per-run dicts of ROA % on the default grid, or None if disabled."""
+    if not config.eval_estimators:
+        return None
+    from sacla_jax.roa import make_training_eval
+
+    fn = make_training_eval(config, trainer.env.unwrapped, trainer.nets, config.eval_estimators)
+
+    def evaluate(state, step: int) -> list[dict]:
+        key = jax.random.fold_in(jax.random.PRNGKey(config.seed_offset), step)
+        host = jax.device_get(fn(state.runs.learner.params, key))
+        return [{k: float(v[r]) for k, v in host.items()} for r in range(config.num_runs)]
+
+    return evaluate
+
+
 def train(
     config: Config | None,
     out: Path,
@@ -127,6 +143,7 @@ def train(
         f"({', '.join(config.methods)} x {config.seeds} seed(s)) on {jax.devices()[0].platform}; "
         "compiling the training step first (tens of seconds on a CPU)..."
     )
+    evaluate = _make_eval(config, trainer)
     bar = Progress(config.total_steps, step, progress)
     t_start = time.perf_counter()
     compile_s, rows = None, []
@@ -140,6 +157,9 @@ def train(
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
             step += n
+            if evaluate is not None and (step % config.eval_every < n or step == config.total_steps):
+                for row, roa in zip(rows, evaluate(state, step), strict=True):
+                    row.update(roa)
             for info, row in zip(runs, rows, strict=True):
                 metrics_file.write(json.dumps({"step": step, **info, **row}) + "\n")
             metrics_file.flush()

@@ -1,9 +1,8 @@
 """make_train(config) -> Trainer: all runs (methods x seeds) in one vmapped lax.scan.
 
 The scan body is: one environment step of every run, buffer insert, one gradient step.
-The global step counter is shared by the runs (they move in lockstep), so the
-`learning_starts` branch stays a real `lax.cond` under vmap. Python runs only between
-chunks, for progress, metrics and checkpoints.
+The global step counter is shared by the runs (they move in lockstep). Python runs only
+between chunks, for progress, metrics and checkpoints.
 """
 
 from __future__ import annotations
@@ -125,15 +124,14 @@ def _make_train(config: Config, env) -> Trainer:
         transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
         buffer = buffer_add(rs.buffer, transition)
 
-        def learn(learner):
-            batch = buffer_sample(buffer, k_batch, config.batch_size)
-            return update(learner, batch, rs.hp, k_update)
-
-        def wait(learner):
-            return learner, {name: jnp.zeros((), jnp.float32) for name in METRIC_NAMES}
-
-        # Gradient steps start once `learning_starts` transitions are stored (SB3).
-        learner, metrics = jax.lax.cond(step + 1 >= config.learning_starts, learn, wait, rs.learner)
+        # Gradient steps start once `learning_starts` transitions are stored (SB3). A select,
+        # not a lax.cond: the update is needed on every step after the first hundred anyway,
+        # and on a GPU a cond costs a device-to-host sync per step.
+        batch = buffer_sample(buffer, k_batch, config.batch_size)
+        updated, metrics = update(rs.learner, batch, rs.hp, k_update)
+        learning = step + 1 >= config.learning_starts
+        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(learning, new, old), updated, rs.learner)
+        metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
         metrics = {
             **metrics,
             "episode_return": info["last_return"],

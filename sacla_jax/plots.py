@@ -91,8 +91,9 @@ def phase_plot(points, lies: dict, titles: dict, path: Path, estimator: str = "w
     rows, cols = _grid(len(lies))
     with plt.rc_context(RC):
         fig, axes = plt.subplots(
-            rows, cols, figsize=(COLUMN_WIDTH, 1.55 * rows + 0.3), squeeze=False, sharex=True, sharey=True
+            rows, cols, figsize=(COLUMN_WIDTH, 1.75 * rows + 0.3), squeeze=False, sharex=True, sharey=True
         )
+        fig.subplots_adjust(hspace=0.45)  # two-line titles must clear the panel above
         th, td = points[:, 1], points[:, 3]
         ux, uy = np.unique(th), np.unique(td)
         regular = len(ux) * len(uy) == len(points) and len(ux) > 1 and len(uy) > 1

@@ -1,0 +1,145 @@
+"""`make paper ENV=pendulum`: the paper's grid end to end (train, evaluate, plot, report).
+
+  python -m experiments.paper --env pendulum                  # 4 methods x 5 seeds, 200k steps
+  python -m experiments.paper --env pendulum --steps 50000    # a shortened grid, stated as such
+  python -m experiments.paper --env pendulum --report-only runs/paper-pendulum
+
+Writes experiments/results/<env>.md: our ROA % by all three estimators beside the paper's
+numbers (SPEC section 5), with the hardware, the wall time and the exact command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+PAPER = {  # ROA %, mean +- std over seeds (paper Figs. 1-2, SPEC section 5)
+    "pendulum": {
+        "sacla:0.5": (85.60, 1.00),
+        "sacla:1": (76.20, 0.82),
+        "polyc:0.5": (70.84, 3.40),
+        "sac": (60.92, 3.10),
+    },
+    "fetch_reach": {
+        "sacla:0.5": (88.87, 0.83),
+        "sacla:1": (85.55, 0.28),
+        "polyc:0.5": (76.75, 1.67),
+        "sac": (79.88, 1.10),
+    },
+}
+ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true")
+
+
+def grid_config(env: str, steps: int | None):
+    from sacla_jax.config import preset
+
+    spec = json.loads((HERE / "configs" / f"{env}.json").read_text())
+    spec["methods"] = tuple(spec["methods"])
+    if steps is not None:
+        spec["total_steps"] = steps
+    return preset(spec.pop("env"), **spec)
+
+
+def _cell(stats: dict | None) -> str:
+    if not stats or stats.get("mean") is None:
+        return "n/a"
+    return f"{stats['mean']:.2f} +- {stats['std']:.2f}"
+
+
+def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str) -> str:
+    roa = json.loads((run_dir / "roa.json").read_text())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
+    lines = [
+        f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
+        f"{config['seeds']} seeds)",
+        "",
+        f"- command: `{command}`",
+        f"- hardware: {hardware}; training wall time {summary['wall_s'] / 60:.1f} min for all "
+        f"{summary['runs']} runs in one program",
+        f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
+        "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
+        "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",
+        f"- paper length: {'yes' if config['total_steps'] == grid_config(env, None).total_steps else 'NO, shortened'}",
+        "",
+        "| method | WM samples | WM mean | true | sublevel (true) | paper (WM samples) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for method, paper in PAPER[env].items():
+        stats = roa["methods"].get(method, {})
+        cells = " | ".join(_cell(stats.get(k)) for k in ESTIMATORS)
+        lines.append(f"| {method} | {cells} | {paper[0]:.2f} +- {paper[1]:.2f} |")
+    ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
+    order_ours = sorted(ours, key=ours.get, reverse=True)
+    order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)
+    lines += [
+        "",
+        f"Ordering by WM-sample ROA, ours: {' > '.join(order_ours)}; paper: {' > '.join(order_paper)}. "
+        + ("The paper's ordering reproduces." if order_ours == order_paper
+           else "The paper's ordering does NOT reproduce here."),
+        "",
+        f"Figures: `{results.stem}_figures/` beside this file (phase plot, ROA curves, value "
+        "surface, WM vs true LV).",
+        "",
+    ]
+    if config.get("nlf_form", "abs") == "abs" and all(
+        (roa["methods"].get(m, {}).get("sublevel_true") or {}).get("mean") == 0.0 for m in PAPER[env]
+    ):
+        lines += [
+            "The sublevel estimate is 0 for every run: the paper's V = |net(x)| + eps takes its minimum "
+            "eps on a whole surface {net = 0}, where the Lie derivative is not negative, so no set "
+            "{V < c} above eps is certified. `--set nlf_form=quadratic` (V(g) = 0 at g only) is the "
+            "option for a meaningful sublevel estimate.",
+            "",
+        ]
+    text = "\n".join(lines)
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(text)
+    figures = results.parent / f"{results.stem}_figures"
+    if (run_dir / "figures").is_dir():
+        shutil.rmtree(figures, ignore_errors=True)
+        shutil.copytree(run_dir / "figures", figures)
+    return text
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="pendulum", choices=sorted(PAPER))
+    parser.add_argument("--steps", type=int, default=None, help="shorten the grid (stated in the report)")
+    parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/paper-ENV)")
+    parser.add_argument("--results", type=Path, default=None, help="report (default experiments/results/ENV.md)")
+    parser.add_argument("--report-only", type=Path, default=None, metavar="RUN",
+                        help="write the report for an evaluated run directory")
+    parser.add_argument("--hardware", default=None, help="hardware line for the report")
+    args = parser.parse_args(argv)
+    import jax
+
+    from sacla_jax.cli import main as cli
+
+    command = "python -m experiments.paper " + shlex.join(argv if argv is not None else sys.argv[1:])
+    device = jax.devices()[0]
+    hardware = args.hardware or f"{device.platform} {device.device_kind}"
+    results = args.results or HERE / "results" / f"{args.env}.md"
+    run_dir = args.report_only
+    if run_dir is None:
+        from sacla_jax.run import train
+
+        run_dir = args.out or Path("runs") / f"paper-{args.env}"
+        config = grid_config(args.env, args.steps)
+        resume = (run_dir / "config.json").is_file() and not (run_dir / "summary.json").is_file()
+        if not (run_dir / "summary.json").is_file():
+            train(None if resume else config, run_dir, resume=resume)
+        for step in (["evaluate", str(run_dir)], ["plot", str(run_dir)]):
+            if cli(step) != 0:
+                return 1
+    print(write_report(args.env, Path(run_dir), results, command, hardware))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

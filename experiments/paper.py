@@ -55,6 +55,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
     roa = json.loads((run_dir / "roa.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
+    full_length = config["total_steps"] == grid_config(env, None).total_steps
     lines = [
         f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
         f"{config['seeds']} seeds)",
@@ -65,7 +66,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
         "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
         "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",
-        f"- paper length: {'yes' if config['total_steps'] == grid_config(env, None).total_steps else 'NO, shortened'}",
+        f"- paper length: {'yes' if full_length else 'NO, shortened'}",
         "",
         "| method | WM samples | WM mean | true | sublevel (true) | paper (WM samples) |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
@@ -108,11 +109,15 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--env", default="pendulum", choices=sorted(PAPER))
     parser.add_argument("--steps", type=int, default=None, help="shorten the grid (stated in the report)")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/paper-ENV)")
-    parser.add_argument("--results", type=Path, default=None, help="report (default experiments/results/ENV.md)")
+    parser.add_argument(
+        "--results", type=Path, default=None, help="report (default experiments/results/ENV.md)"
+    )
     parser.add_argument("--report-only", type=Path, default=None, metavar="RUN",
                         help="write the report for an evaluated run directory")
     parser.add_argument("--hardware", default=None, help="hardware line for the report")

@@ -43,6 +43,9 @@ def _train_parser(sub) -> None:
         help="override any config field, e.g. --set nlf_lr=1e-3 --set lie_samples=8",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress line")
+    p.add_argument(
+        "--tensorboard", action="store_true", help="also write TensorBoard event files (RUN/tensorboard/)"
+    )
 
 
 def _parse_value(text: str):
@@ -60,7 +63,7 @@ def cmd_train(args) -> int:
     from sacla_jax.run import train
 
     if args.resume is not None:
-        train(None, args.resume, resume=True, progress=not args.no_progress)
+        train(None, args.resume, resume=True, progress=not args.no_progress, tensorboard=args.tensorboard)
         return 0
     overrides = {}
     for item in args.set:
@@ -77,7 +80,7 @@ def cmd_train(args) -> int:
     except TypeError as err:
         raise SystemExit(f"--set: {err}") from None
     out = args.out or Path("runs") / f"{config.env}-{'_'.join(methods).replace(':', '')}"
-    train(config, out, overwrite=args.overwrite, progress=not args.no_progress)
+    train(config, out, overwrite=args.overwrite, progress=not args.no_progress, tensorboard=args.tensorboard)
     return 0
 
 

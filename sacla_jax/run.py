@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -98,6 +99,18 @@ def _hms(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
+def _mark_failures(rows: list[dict], state) -> None:
+    """Flag runs whose losses or observations went non-finite (trainer.Health)."""
+    from sacla_jax.trainer import HEALTH_QUANTITIES
+
+    health = jax.device_get(state.runs.health)
+    for r, row in enumerate(rows):
+        row["failed"] = bool(health.failed[r])
+        if row["failed"]:
+            row["failed_step"] = int(health.step[r])
+            row["failed_quantity"] = HEALTH_QUANTITIES[int(health.quantity[r])]
+
+
 def _make_eval(config: Config, trainer):
     """(state, step) -> per-run dicts of ROA % on the default grid, or None if disabled."""
     if not config.eval_estimators:
@@ -114,6 +127,57 @@ def _make_eval(config: Config, trainer):
     return evaluate
 
 
+class _StopFlag:
+    """SIGINT sets it; the loop finishes the chunk in flight, checkpoints and stops."""
+
+    def __init__(self):
+        self.set = False
+        self._previous = None
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.set:  # a second Ctrl-C: stop now
+                raise KeyboardInterrupt
+            self.set = True
+
+        try:
+            self._previous = signal.signal(signal.SIGINT, handler)
+        except ValueError:  # not the main thread: no handler, Ctrl-C behaves as usual
+            self._previous = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+class _TensorBoard:
+    """Optional event files next to metrics.jsonl, one folder (tag set) per run."""
+
+    def __init__(self, out: Path, runs: list[dict], enabled: bool):
+        self.writers = []
+        if not enabled:
+            return
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise ConfigError("tensorboard: tensorboardX is not installed (pip install tensorboardX)") \
+                from None
+        for info in runs:
+            name = f"run{info['run']:03d}_{info['method'].replace(':', '')}_seed{info['seed']}"
+            self.writers.append(SummaryWriter(str(out / "tensorboard" / name)))
+
+    def write(self, step: int, rows: list[dict]) -> None:
+        for writer, row in zip(self.writers, rows, strict=False):
+            for key, value in row.items():
+                if isinstance(value, float) and math.isfinite(value):
+                    writer.add_scalar(key, value, step)
+
+    def close(self) -> None:
+        for writer in self.writers:
+            writer.close()
+
+
 def train(
     config: Config | None,
     out: Path,
@@ -121,16 +185,18 @@ def train(
     overwrite: bool = False,
     progress: bool = True,
     log=print,
+    tensorboard: bool = False,
 ) -> dict:
     """Train every run of `config` into `out`; returns the summary."""
     if config is None and not resume:
         raise ConfigError("config: give a configuration, or resume an existing run")
     out = Path(out)
     config = prepare_run_dir(out, config, resume, overwrite)
-    write_json_atomic(out / "config.json", config.to_dict())
+    enable_compile_cache()
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
 
     trainer = make_train(config)
+    log(check_memory(config, trainer))
     state = trainer.init(run_keys(config))
     step = 0
     if resume and latest_step(out / "checkpoints") is not None:
@@ -140,43 +206,121 @@ def train(
     runs = config.runs()
     log(
         f"training {len(runs)} run(s) on {config.env} for {config.total_steps} steps "
-        f"({', '.join(config.methods)} x {config.seeds} seed(s)) on {jax.devices()[0].platform}; "
-        "compiling the training step first (tens of seconds on a CPU)..."
+        f"({', '.join(config.methods)} x {config.seeds} seed(s)) on {trainer.mesh.devices.size} "
+        f"{jax.devices()[0].platform} device(s); compiling the training step first "
+        "(tens of seconds on a CPU)..."
     )
+    t_start = time.perf_counter()
+    with _StopFlag() as stop:
+        step, rows = _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop)
+    wall = time.perf_counter() - t_start
+    failed = [
+        {"run": info["run"], "method": info["method"], "seed": info["seed"], "step": row["failed_step"],
+         "quantity": row["failed_quantity"]}
+        for info, row in zip(runs, rows, strict=False) if row.get("failed")
+    ]
+    for f in failed:
+        log(f"run {f['run']} ({f['method']}, seed {f['seed']}) FAILED: {f['quantity']} became "
+            f"non-finite at step {f['step']}; its updates stopped there")
+    summary = {
+        "failed_runs": failed,
+        "steps": step,
+        "runs": len(runs),
+        "wall_s": wall,
+        "final": [{**info, **row} for info, row in zip(runs, rows, strict=False)],
+    }
+    if step < config.total_steps:
+        log(f"interrupted at step {step}: checkpoint saved; continue with --resume {out}")
+        return {**summary, "interrupted": True}
+    write_json_atomic(out / "summary.json", summary)
+    log(f"done: {step} steps x {len(runs)} run(s) in {_hms(wall)}; run directory {out}")
+    return summary
+
+
+def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
+    """Chunks of log_every steps until done or stopped; returns (step, last rows)."""
     evaluate = _make_eval(config, trainer)
     bar = Progress(config.total_steps, step, progress)
-    t_start = time.perf_counter()
-    compile_s, rows = None, []
+    board = _TensorBoard(out, runs, tensorboard)
+    rows = []
     metrics_file = (out / "metrics.jsonl").open("a")
     try:
         while step < config.total_steps:
             n = min(config.log_every, config.total_steps - step)
-            t0 = time.perf_counter()
             state, metrics = trainer.run_chunk(state, n)
             rows = summarize_chunk(metrics, step + n >= config.learning_starts, len(runs))
-            if compile_s is None:
-                compile_s = time.perf_counter() - t0
             step += n
+            _mark_failures(rows, state)
             if evaluate is not None and (step % config.eval_every < n or step == config.total_steps):
                 for row, roa in zip(rows, evaluate(state, step), strict=True):
                     row.update(roa)
             for info, row in zip(runs, rows, strict=True):
                 metrics_file.write(json.dumps({"step": step, **info, **row}) + "\n")
             metrics_file.flush()
+            board.write(step, rows)
             bar.update(step, rows, len(runs))
-            if step % config.checkpoint_every < n or step == config.total_steps:
+            if step % config.checkpoint_every < n or step == config.total_steps or stop.set:
                 save_state(out / "checkpoints", step, state)
+            if stop.set:
+                break
     finally:
         metrics_file.close()
+        board.close()
         bar.close()
-    wall = time.perf_counter() - t_start
-    summary = {
-        "steps": step,
-        "runs": len(runs),
-        "wall_s": wall,
-        "first_chunk_s": compile_s,
-        "final": [{**info, **row} for info, row in zip(runs, rows, strict=True)],
-    }
-    write_json_atomic(out / "summary.json", summary)
-    log(f"done: {step} steps x {len(runs)} run(s) in {_hms(wall)}; run directory {out}")
-    return summary
+    return step, rows
+
+
+def enable_compile_cache() -> Path | None:
+    """Persistent XLA compilation cache: a second run of the same shapes skips compiling.
+
+    Folder: $SACLA_JAX_CACHE, else $XDG_CACHE_HOME/sacla_jax/xla, else ~/.cache/sacla_jax/xla;
+    SACLA_JAX_CACHE=off disables it.
+    """
+    import os
+
+    setting = os.environ.get("SACLA_JAX_CACHE", "")
+    if setting.lower() in ("off", "0", "none"):
+        return None
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sacla_jax" / "xla"
+    folder = Path(setting) if setting else base
+    folder.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return folder
+
+
+def planned_memory_bytes(config: Config, trainer) -> int:
+    """Bytes of the training state (buffers dominate), from its shapes."""
+    shapes = jax.eval_shape(trainer.init, run_keys(config))
+    return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(shapes)))
+
+
+def available_memory_bytes() -> int | None:
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        limit = stats.get("bytes_limit")
+        return None if limit is None else int(limit) * len(jax.devices())
+    try:
+        import os
+
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(config: Config, trainer) -> str:
+    """The planned state size; refuse (ConfigError) a run that will not fit."""
+    need = planned_memory_bytes(config, trainer)
+    have = available_memory_bytes()
+    # The chunk holds input and output states while it runs (donation frees one after).
+    if have is not None and 2 * need > have:
+        per_run = need / trainer.num_padded
+        fits = max(0, int(have / 2 / per_run))
+        raise ConfigError(
+            f"memory: {trainer.num_padded} run(s) need about {2 * need / 2**30:.1f} GiB (state "
+            f"{need / 2**30:.1f} GiB, buffer capacity {config.buffer_capacity} per run) but "
+            f"{have / 2**30:.1f} GiB is available; lower buffer_size (--set buffer_size=N), or "
+            f"train at most {fits} run(s) per program"
+        )
+    return f"planned training state: {need / 2**20:,.0f} MiB for {trainer.num_padded} run(s)"

@@ -28,12 +28,41 @@ from sacla_jax.learner import (
 from sacla_jax.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
 
 
+class Health(NamedTuple):
+    """Per-run NaN/inf watch: once a loss or the observation goes non-finite, the run's
+    updates stop (its parameters stay at their last finite values) and this records when
+    and what; the other runs go on."""
+
+    failed: jax.Array  # bool
+    step: jax.Array  # env step at which it failed (-1: healthy)
+    quantity: jax.Array  # index into HEALTH_QUANTITIES
+
+
+HEALTH_QUANTITIES = METRIC_NAMES + ("observation",)
+
+
+def healthy() -> Health:
+    return Health(jnp.zeros((), bool), jnp.full((), -1, jnp.int32), jnp.full((), -1, jnp.int32))
+
+
+def check_health(health: Health, step, metrics: dict, obs) -> Health:
+    checks = [jnp.all(jnp.isfinite(metrics[name])) for name in METRIC_NAMES]
+    finite = jnp.stack(checks + [jnp.all(jnp.isfinite(obs))])
+    newly = ~health.failed & ~jnp.all(finite)
+    return Health(
+        failed=health.failed | newly,
+        step=jnp.where(newly, step + 1, health.step),
+        quantity=jnp.where(newly, jnp.argmin(finite).astype(jnp.int32), health.quantity),
+    )
+
+
 class RunState(NamedTuple):
     learner: LearnerState
     env_state: object  # brax State of the AutoReset-wrapped env
     buffer: Buffer
     key: jax.Array
     hp: RunHyperparams
+    health: Health
 
 
 class TrainState(NamedTuple):
@@ -87,7 +116,7 @@ def _make_train(config: Config, env) -> Trainer:
         k_learner, k_env, k_run = jax.random.split(key, 3)
         learner = init_learner(nets, config, k_learner, obs_size, action_size)
         return RunState(
-            learner, env.reset(k_env), buffer_init(capacity, obs_size, action_size), k_run, hp
+            learner, env.reset(k_env), buffer_init(capacity, obs_size, action_size), k_run, hp, healthy()
         )
 
     def init(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
@@ -130,15 +159,17 @@ def _make_train(config: Config, env) -> Trainer:
         batch = buffer_sample(buffer, k_batch, config.batch_size)
         updated, metrics = update(rs.learner, batch, rs.hp, k_update)
         learning = step + 1 >= config.learning_starts
-        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(learning, new, old), updated, rs.learner)
         metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
+        health = check_health(rs.health, step, metrics, info["next_obs"])
+        keep_new = learning & ~health.failed
+        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(keep_new, new, old), updated, rs.learner)
         metrics = {
             **metrics,
             "episode_return": info["last_return"],
             "episode_length": info["last_length"].astype(jnp.float32),
             "episode_done": env_state.done,
         }
-        return RunState(learner, env_state, buffer, key, rs.hp), metrics
+        return RunState(learner, env_state, buffer, key, rs.hp, health), metrics
 
     def scan_body(state: TrainState, _):
         runs, metrics = jax.vmap(run_step, in_axes=(0, None))(state.runs, state.step)

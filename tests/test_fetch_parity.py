@@ -74,14 +74,24 @@ def test_reset_matches_original(env, fns, genv):
     assert set(s.info) >= {"terminated", "truncated", "steps", "goal", "rng"}
 
 
-# "unclipped" (|a| up to 3, clipped to saturated moves) drives the fingers onto the table
-# near its edge at steps 38/43; our table-top plane is infinite, the original's box is not:
-# 7.5e-2 m error (C MuJoCo with the box instead of the plane: 1.6e-2). Known gap, open.
-_KNOWN_GAP = pytest.mark.xfail(strict=True, reason="table top plane vs box edge, see above")
+# "unclipped" (|a| up to 3, clipped to saturated moves) takes the gripper past the table's
+# edge (x > 1.55) and below its top; the fingers touch the table's side (modelled: the
+# finger-table contact is box-box, error 9e-3 m by step 44), then at step 45 the
+# original's gripper_link *mesh* hits the table's top edge, which our model does not
+# collide (only the fingers do): 2.5e-2 m. Not reachable by goal-directed motion (goals lie
+# within x <= 1.49), so a known gap; the clipping itself is tested in test_actions_clipped.
+_KNOWN_GAP = pytest.mark.xfail(strict=True, reason="gripper_link mesh vs table edge, see above")
+_DEFAULT = ("bang_bang", "into_table")  # the rest in `make test-slow`
 
 
-@pytest.mark.parametrize("name", [n if n != "unclipped" else pytest.param(n, marks=_KNOWN_GAP)
-                                  for n in SEQS])
+def _param(name):
+    marks = [] if name in _DEFAULT else [pytest.mark.slow]
+    if name == "unclipped":
+        marks.append(_KNOWN_GAP)
+    return pytest.param(name, marks=marks)
+
+
+@pytest.mark.parametrize("name", [_param(n) for n in SEQS])
 def test_episode_parity(name, fns, genv):
     actions = SEQS[name]
     genv.reset(seed=1)
@@ -110,11 +120,21 @@ def test_episode_parity(name, fns, genv):
         assert z_ref.min() < 0.43 and z_ours.min() > 0.41
 
 
-def test_action_scale_is_caught(env, genv):
-    """With the action scale doubled (0.1 instead of 0.05) the bang-bang episode must break
-    the parity bound, i.e. the parity test can fail."""
+def test_actions_clipped(env, fns):
+    """Out-of-range actions act as their clipped values (the original clips to [-1, 1])."""
+    s = fns["reset"](jax.random.PRNGKey(1))
+    a = jnp.asarray(SEQS["unclipped"][0], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(fns["step"](s, a).obs),
+                                  np.asarray(fns["step"](s, jnp.clip(a, -1, 1)).obs))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("setting,value", [("ACTION_SCALE", 0.1), ("N_SUBSTEPS", 10)])
+def test_wrong_setting_is_caught(env, genv, setting, value):
+    """With the action scale doubled (0.1 instead of 0.05) or half the substeps, the
+    bang-bang episode breaks the parity bound, i.e. the parity test can fail."""
     a = SEQS["bang_bang"]
-    step2 = jax.jit(lambda st, act: _scaled_step(env, st, act, 2.0))
+    step2 = jax.jit(lambda st, act: _patched_step(env, st, act, setting, value))
     genv.reset(seed=1)
     s = env.reset(jax.random.PRNGKey(1))
     err = 0.0
@@ -122,17 +142,17 @@ def test_action_scale_is_caught(env, genv):
         obs, *_ = genv.step(a[t].astype(np.float32))
         s = step2(s, jnp.asarray(a[t], jnp.float32))
         err = max(err, np.abs(np.asarray(s.obs[6:9]) - obs["observation"][0:3]).max())
-    print(f"action scale 0.1: max |grip_pos err| {err:.2e} m")
+    print(f"{setting} = {value}: max |grip_pos err| {err:.2e} m")
     assert err > GRIP_TOL, err
 
 
-def _scaled_step(env, state, action, factor):
-    old = fr.ACTION_SCALE
-    fr.ACTION_SCALE = old * factor  # read at trace time
+def _patched_step(env, state, action, setting, value):
+    old = getattr(fr, setting)
+    setattr(fr, setting, value)  # read at trace time
     try:
         return env.step(state, action)
     finally:
-        fr.ACTION_SCALE = old
+        setattr(fr, setting, old)
 
 
 def test_goal_sampling(env, genv):
@@ -186,14 +206,15 @@ def test_reset_to_equilibrium_grid(env, fns):
     np.testing.assert_allclose(big[:, 9:11], np.broadcast_to(gs0, (17 ** 3, 2)))
 
 
+@pytest.mark.slow  # compiling the nested-vmap step takes ~30 s here
 def test_nested_vmap(env, fns):
     keys = jax.random.split(jax.random.PRNGKey(5), 6).reshape(2, 3, -1)
-    reset = jax.vmap(jax.vmap(env.reset))
+    reset = jax.jit(jax.vmap(jax.vmap(env.reset)))
     step = jax.jit(jax.vmap(jax.vmap(env.step)))
     s = reset(keys)
     a = jax.random.uniform(jax.random.PRNGKey(6), (2, 3, 4), minval=-1, maxval=1)
     s = step(s, a)
     assert s.obs.shape == (2, 3, 16) and s.reward.shape == (2, 3)
     # the batched result equals the single-env one
-    one = fns["step"](env.reset(keys[1, 2]), a[1, 2])
+    one = fns["step"](fns["reset"](keys[1, 2]), a[1, 2])
     np.testing.assert_allclose(np.asarray(s.obs[1, 2]), np.asarray(one.obs), atol=1e-5)

@@ -119,3 +119,39 @@ def test_mismatched_checkpoint_names_the_entry(tiny_run, tmp_path):
     like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
     with pytest.raises(CheckpointError, match=r"critic.*shape \(4, 2, 16\).*expected \(4, 2, 32\)"):
         restore_state(tiny_run / "checkpoints", like)
+
+
+def test_nan_in_one_run_is_flagged_and_the_others_go_on():
+    from sacla_jax.config import run_hyperparams
+    from sacla_jax.trainer import HEALTH_QUANTITIES
+
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    trainer = make_train(config)
+    hp = run_hyperparams(config)
+    hp = hp._replace(critic_lr=hp.critic_lr.at[2].set(1e38))  # run 2 diverges
+    state = trainer.init(run_keys(config), hp)
+    for _ in range(2):
+        state, _ = trainer.run_chunk(state, 150)
+    health = jax.device_get(state.runs.health)
+    assert list(health.failed) == [False, False, True, False]
+    assert config.learning_starts <= health.step[2] <= 300  # the first gradient steps diverge
+    assert HEALTH_QUANTITIES[health.quantity[2]] in ("critic_loss", "actor_loss", "shaped_reward")
+    for r in (0, 1, 3):
+        params = jax.tree_util.tree_map(lambda x: x[r], state.runs.learner.params)
+        assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(params))
+    frozen = jax.tree_util.tree_map(lambda x: x[2], state.runs.learner.params.actor)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(frozen))  # last finite values
+
+
+def test_same_config_and_seed_give_identical_metrics(tiny_run, tmp_path):
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    train(config, tmp_path / "again", **quiet)
+    assert (tmp_path / "again" / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
+def test_runs_are_sharded_over_the_host_devices(tiny_run):
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    trainer = make_train(config)
+    assert trainer.mesh.devices.size == min(len(jax.devices()), 4)
+    odd = make_train(preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=1, **TINY))
+    assert odd.num_padded % odd.mesh.devices.size == 0 and odd.num_padded >= 3

@@ -20,6 +20,11 @@ utils/mujoco_utils.py), and what this port reproduces:
   Never terminates; truncated at 50 steps.
 
 Changes to the model for MJX, all made in Python below (`mjx_model`), each with its reason.
+The substep (`make_step`) is MJX's pipeline with three replacements: the finger-table
+contacts (`_TableContacts`: finger boxes against the finite table box, instead of MJX's
+convex collision against an infinite plane), the weld's J-dot term (`_WeldJdot`), and a
+dense unrolled Newton solver (`_newton`) with the Euler step, instead of MJX's solver.
+The loops carry only (qpos, qvel, warm start), and so does `State.pipeline_state`.
 """
 
 from __future__ import annotations
@@ -32,9 +37,7 @@ import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
-from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import math as mjx_math
-from mujoco.mjx._src import solver as mjx_solver
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
@@ -197,8 +200,10 @@ def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
     # (a soft weld, a joint limit, a few contacts): in C MuJoCo 3 iterations match 100
     # to < 1e-6 m of grip_pos over our test episodes, 2 do not (2.5e-2 m when pushing into
     # the table), 1 is far off (0.4 m). Under vmap MJX runs every lane to the iteration
-    # cap, so the cap is the cost: 3 iterations and 4 line-search steps (measured in MJX:
-    # same parity errors as 4/8, 35% faster).
+    # cap, so the cap is the cost: 3 iterations. (These options are for mjx.step; the env
+    # itself runs its own unrolled Newton solver, `_newton`, with the same 3 iterations
+    # and `ls_iterations` exact line-search steps: 3/1 and 3/3 give the same parity
+    # errors, 2 iterations 1.2e-2 m pushing into the table, 1 lets it pass through.)
     m.opt.iterations = iterations
     m.opt.ls_iterations = ls_iterations
     return m
@@ -299,21 +304,146 @@ class _WeldJdot:
         return d.tree_replace({"_impl.efc_aref": aref})
 
 
-def make_step(m: mujoco.MjModel, weld_jdot: bool = True):
-    """mjx.step (forward + Euler) with C MuJoCo's weld reference term (see _WeldJdot)."""
-    fix = _WeldJdot(m) if weld_jdot else None
+def _newton(M, qfrc_smooth, qacc_smooth, J, D, aref, ne, qacc_warm, iterations, ls_steps):
+    """C MuJoCo's Newton solver (pyramidal cones, no friction loss), dense and unrolled.
 
-    def step(mx, d):
-        d = mjx_forward.fwd_position(mx, d)
-        d = mjx_forward.fwd_velocity(mx, d)
+    Minimises 0.5 (a - a0)' M (a - a0) + 0.5 sum_i D_i (J_i a - aref_i)^2 over the active
+    rows (equality rows always; limit and contact rows while J_i a - aref_i < 0), starting
+    from the cheaper of the warm start and a0 as C and MJX do. Each iteration takes the
+    Newton step of the current active set and an exact line search on the piecewise
+    quadratic (`ls_steps` 1-D Newton steps; the best of the candidates is kept). No
+    while loops: MJX's solver is a while loop over a ~40-field context, which on this CPU
+    costs ~200 us per substep at batch 1 (85% of the substep)."""
+    eq = jnp.arange(J.shape[0]) < ne
+
+    def parts(qacc):
+        jar = J @ qacc - aref
+        act = eq | (jar < 0)
+        return jar, act
+
+    def cost(qacc):
+        jar, act = parts(qacc)
+        return (0.5 * (M @ qacc - qfrc_smooth) @ (qacc - qacc_smooth)
+                + 0.5 * jnp.sum(D * jar * jar * act))
+
+    qacc = jnp.where(cost(qacc_warm) < cost(qacc_smooth), qacc_warm, qacc_smooth)
+    for _ in range(iterations):
+        jar, act = parts(qacc)
+        ma = M @ qacc
+        grad = ma - qfrc_smooth + J.T @ (D * jar * act)
+        h = M + J.T @ ((D * act)[:, None] * J)
+        p = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), grad)
+        jv, g1, g2 = J @ p, p @ (ma - qfrc_smooth), p @ (M @ p)
+        c0 = 0.5 * (ma - qfrc_smooth) @ (qacc - qacc_smooth)
+
+        def line(alpha, jar=jar, jv=jv, c0=c0, g1=g1, g2=g2):
+            j = jar + alpha * jv
+            a = eq | (j < 0)
+            f = c0 + alpha * g1 + 0.5 * alpha * alpha * g2 + 0.5 * jnp.sum(D * j * j * a)
+            return f, g1 + alpha * g2 + jnp.sum(a * D * j * jv), g2 + jnp.sum(a * D * jv * jv)
+
+        best_a, best_f = jnp.zeros(()), line(0.0)[0]
+        alpha = jnp.ones(())
+        for _ in range(ls_steps):
+            f, d1, d2 = line(alpha)
+            better = f < best_f
+            best_a, best_f = jnp.where(better, alpha, best_a), jnp.where(better, f, best_f)
+            alpha = alpha - d1 / jnp.maximum(d2, 1e-12)
+        f = line(alpha)[0]
+        best_a = jnp.where(f < best_f, alpha, best_a)
+        qacc = qacc + best_a * p
+    jar, act = parts(qacc)
+    return qacc, J.T @ (-D * jar * act)
+
+
+TABLE_CENTER = np.array([1.3, 0.75, 0.2])  # table0 body position
+TABLE_HALF = np.array([0.25, 0.35, 0.2])  # table0 box half-sizes
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+_FACE_N = np.concatenate([np.eye(3), -np.eye(3)])  # outward normals of the table's faces
+
+
+class _TableContacts:
+    """Finger box - table box contacts, computed directly (replaces MJX's collision).
+
+    MJX collides boxes as convex meshes (slow), and a plane for the table top is infinite
+    (wrong beyond the table's edge). Here each corner of a finger box is tested against
+    the table box: its distance is the box's signed distance along the face whose plane
+    it is farthest out of (exact inside the box and above the top), with that face's
+    normal; the 4 closest corners of each finger are its contacts, as MJX's plane-box
+    gives the 4 lowest corners (the bottom face) when the finger is flat on the top.
+    Everything else of the contacts (geoms, friction, solref, solimp, margin, condim 4)
+    is MJX's own for these pairs, taken from one collision call at construction."""
+
+    def __init__(self, m: mujoco.MjModel, mx, d0, per_finger: int = 4):
+        from mujoco.mjx._src import collision_driver, smooth
+
+        c = collision_driver.collision(mx, smooth.kinematics(mx, d0))._impl.contact
+        self.geoms = np.asarray(c.geom2).reshape(-1, 4)[:, 0]  # per finger, 4 contacts each
+        keep = np.concatenate([np.arange(per_finger) + 4 * i for i in range(len(self.geoms))])
+        self.contact0 = jax.tree.map(lambda x: x[keep], c)
+        self.k = per_finger
+        assert len(self.geoms) == 2 and set(np.asarray(c.geom1)) == {m.geom("table0:top").id}
+        self.half = np.asarray(m.geom_size[self.geoms])  # (2, 3)
+
+    def __call__(self, d):
+        dt = d.geom_xpos.dtype
+        pos = d.geom_xpos[self.geoms]  # (2, 3)
+        mat = d.geom_xmat[self.geoms]  # (2, 3, 3)
+        corners = pos[:, None] + jnp.einsum("fij,fkj->fki", mat,
+                                            jnp.asarray(_CORNERS * self.half[:, None], dt))
+        rel = corners - jnp.asarray(TABLE_CENTER, dt)
+        sd = jnp.concatenate([rel - TABLE_HALF, -rel - TABLE_HALF], axis=-1)  # (2, 8, 6)
+        face = jnp.argmax(sd, axis=-1)
+        dist = jnp.max(sd, axis=-1)
+        _, idx = jax.lax.top_k(-dist, self.k)  # (2, k)
+        dist = jnp.take_along_axis(dist, idx, axis=1).reshape(-1)
+        corner = jnp.take_along_axis(corners, idx[..., None], axis=1).reshape(-1, 3)
+        n = jnp.asarray(_FACE_N, dt)[jnp.take_along_axis(face, idx, axis=1).reshape(-1)]
+        frame = jax.vmap(mjx_math.make_frame)(n)
+        c = self.contact0.replace(dist=dist, pos=corner - 0.5 * dist[:, None] * n, frame=frame)
+        return d.tree_replace({"_impl.contact": c})
+
+
+def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls_steps: int = 3,
+              table=None):
+    """One physics substep (mj_step with the Euler integrator) as (qpos, qvel, qacc_warmstart)
+    -> the same, for a Data `d_base` holding the mocap target. MJX's pipeline for the
+    position and velocity stages (minus the stages this model does not use: tendons,
+    cameras, actuators), C MuJoCo's weld reference term (see _WeldJdot), then a dense
+    unrolled Newton solver (`_newton`) and the Euler step with implicit joint damping.
+    Only hinge and slide joints, so qpos integrates as qpos + h qvel."""
+    from mujoco.mjx._src import collision_driver, constraint, passive, smooth
+
+    assert np.all(np.isin(m.jnt_type, [mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE]))
+    assert m.nu == 0 and m.ntendon == 0 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL and not np.any(m.dof_frictionloss)
+    fix = _WeldJdot(m) if weld_jdot else None
+    h = m.opt.timestep
+    damp = np.diag(h * m.dof_damping)
+
+    def substep(mx, d_base, q, v, w):
+        d = d_base.replace(qpos=q, qvel=v)
+        d = smooth.kinematics(mx, d)
+        d = smooth.com_pos(mx, d)
+        d = smooth.crb(mx, d)
+        d = collision_driver.collision(mx, d) if table is None else table(d)
+        d = constraint.make_constraint(mx, d)
+        d = smooth.com_vel(mx, d)
+        d = passive.passive(mx, d)
+        d = smooth.rne(mx, d)
         if fix is not None:
             d = fix(mx, d)
-        d = mjx_forward.fwd_actuation(mx, d)
-        d = mjx_forward.fwd_acceleration(mx, d)
-        d = mjx_solver.solve(mx, d)
-        return mjx_forward.euler(mx, d)
+        M = d._impl.M
+        qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_applied
+        qacc_smooth = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), qfrc_smooth)
+        qacc, qfrc_c = _newton(M, qfrc_smooth, qacc_smooth, d._impl.efc_J, d._impl.efc_D,
+                               d._impl.efc_aref, d._impl.ne, w, iterations, ls_steps)
+        qacc_e = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M + damp),
+                                            qfrc_smooth + qfrc_c)
+        v = v + h * qacc_e
+        return q + h * v, v, qacc
 
-    return step
+    return substep
 
 
 class FetchReach(Env):
@@ -321,8 +451,8 @@ class FetchReach(Env):
 
     max_episode_steps = MAX_EPISODE_STEPS
 
-    def __init__(self, reward_type: str = "sparse", contacts: str = "table_plane",
-                 iterations: int = 3, ls_iterations: int = 4, weld_jdot: bool = True,
+    def __init__(self, reward_type: str = "sparse", contacts: str = "table",
+                 iterations: int = 3, ls_iterations: int = 1, weld_jdot: bool = True,
                  freeze=FROZEN_JOINTS, **kwargs):
         if reward_type not in ("sparse", "dense"):
             raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
@@ -330,12 +460,12 @@ class FetchReach(Env):
         m0 = original_model()
         setup = env_setup(m0)  # on the unmodified model: Gymnasium's exact initial state
         self.initial_gripper_xpos = setup["initial_gripper_xpos"]
-        m = mjx_model(setup["qpos"], contacts=contacts, iterations=iterations,
+        m = mjx_model(setup["qpos"],
+                      contacts="table_plane" if contacts == "table" else contacts, iterations=iterations,
                       ls_iterations=ls_iterations, freeze=freeze)
         self.mj_model = m
         self.dt = m.opt.timestep * N_SUBSTEPS
         self._m = mjx.put_model(m)
-        self._substep = make_step(m, weld_jdot)
         self._grip_mask = _chain_mask(m, m.body("robot0:gripper_link").id)
         self._grip_root = int(m.body_rootid[m.body("robot0:gripper_link").id])
         self._grip_site = m.site("robot0:grip").id
@@ -347,6 +477,8 @@ class FetchReach(Env):
         d.time = setup["time"]
         mujoco.mj_forward(m, d)
         self._d0 = mjx.put_data(m, d)
+        table = _TableContacts(m, self._m, self._d0) if contacts == "table" else None
+        self._substep = make_step(m, weld_jdot, iterations, ls_iterations, table)
         self.initial_qpos, self.initial_qvel = d.qpos.copy(), d.qvel.copy()
         self._obs0 = self._observation(self._d0)  # (10,) at reset
         # grip site offset from the gripper body (world frame; the weld holds the rotation)
@@ -387,7 +519,30 @@ class FetchReach(Env):
         zero = jnp.zeros((), jnp.float32)
         info = {"terminated": zero, "truncated": zero, "steps": jnp.zeros((), jnp.int32),
                 "goal": goal, "rng": rng}
-        return State(pipeline_state=d, obs=obs, reward=zero, done=zero, metrics={}, info=info)
+        return State(pipeline_state=self._pipeline(d), obs=obs, reward=zero, done=zero,
+                     metrics={}, info=info)
+
+    def _pipeline(self, d) -> dict:
+        """The physics state carried between env steps: qpos, qvel, the solver's warm start,
+        and the gripper body's pose (the next action moves the mocap relative to it). A
+        small pytree on purpose: carrying a whole mjx.Data (84 arrays) through loops costs
+        ~25 us per iteration on this CPU."""
+        g = self._gripper_body
+        return {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart,
+                "gripper_xpos": d.xpos[g], "gripper_xquat": d.xquat[g]}
+
+    def _simulate(self, mocap_pos, mocap_quat, q, v, w, n):
+        """n substeps with the mocap at (mocap_pos, mocap_quat); returns (q, v, w)."""
+        m = self._m
+        d_base = self._d0.replace(mocap_pos=mocap_pos[None].astype(self._d0.mocap_pos.dtype),
+                                  mocap_quat=mocap_quat[None].astype(self._d0.mocap_quat.dtype))
+        return jax.lax.fori_loop(0, n, lambda _, c: self._substep(m, d_base, *c), (q, v, w))
+
+    def _settled_data(self, q, v, w):
+        """_step_callback: block the gripper (finger qpos -> 0), then forward kinematics."""
+        m = self._m
+        d = self._d0.replace(qpos=q.at[self._finger_qadr].set(0.0), qvel=v, qacc_warmstart=w)
+        return mjx.com_pos(m, mjx.kinematics(m, d))
 
     # -- brax Env API ------------------------------------------------------------------
     def reset(self, rng: jax.Array) -> State:
@@ -397,19 +552,14 @@ class FetchReach(Env):
         return self._state(self._d0, goal, rng, self._obs0)
 
     def step(self, state: State, action: jax.Array) -> State:
-        m = self._m
-        d = state.pipeline_state
+        ps = state.pipeline_state
         a = jnp.clip(action, -1.0, 1.0)
         # mocap_set_action: mocap = gripper body pose (from the last forward) + delta.
-        mocap_pos = d.xpos[self._gripper_body] + ACTION_SCALE * a[:3]
-        mocap_quat = d.xquat[self._gripper_body] + jnp.asarray(MOCAP_QUAT)
-        d = d.replace(mocap_pos=mocap_pos[None].astype(d.mocap_pos.dtype),
-                      mocap_quat=mocap_quat[None].astype(d.mocap_quat.dtype))
-        d = jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, x: self._substep(m, x), d)
-        # _step_callback: block the gripper (finger qpos -> 0), then forward kinematics.
-        d = d.replace(qpos=d.qpos.at[self._finger_qadr].set(0.0))
-        d = mjx.kinematics(m, d)
-        d = mjx.com_pos(m, d)
+        mocap_pos = ps["gripper_xpos"] + ACTION_SCALE * a[:3]
+        mocap_quat = ps["gripper_xquat"] + jnp.asarray(MOCAP_QUAT)
+        q, v, w = self._simulate(mocap_pos, mocap_quat, ps["qpos"], ps["qvel"],
+                                 ps["qacc_warmstart"], N_SUBSTEPS)
+        d = self._settled_data(q, v, w)
         goal = state.info["goal"]
         obs10 = self._observation(d)
         obs = jnp.concatenate([obs10[:3], goal, obs10]).astype(jnp.float32)
@@ -417,7 +567,7 @@ class FetchReach(Env):
         truncated = (steps >= MAX_EPISODE_STEPS).astype(jnp.float32)
         terminated = jnp.zeros((), jnp.float32)
         info = dict(state.info, steps=steps, truncated=truncated, terminated=terminated)
-        return state.replace(pipeline_state=d, obs=obs, reward=self._reward(obs10[:3], goal),
+        return state.replace(pipeline_state=self._pipeline(d), obs=obs, reward=self._reward(obs10[:3], goal),
                              done=jnp.maximum(terminated, truncated), info=info)
 
     # -- starting from a given observation (for the Lyapunov terms and the true ROA) ------
@@ -429,18 +579,14 @@ class FetchReach(Env):
         10 x 20 substeps from the reset state, as the original's setup brings the gripper
         to its start. Velocities end near zero (the obs' velocities are not imposed) and
         the finger qpos are zeroed as after every step. The returned obs is the true state."""
-        m = self._m
         obs = jnp.asarray(obs, jnp.float32)
         goal = obs[3:6]
-        d = self._d0
+        d0 = self._d0
         target = obs[6:9] - jnp.asarray(self._site_offset, jnp.float32)
-        d = d.replace(mocap_pos=target[None].astype(d.mocap_pos.dtype),
-                      mocap_quat=jnp.asarray(MOCAP_QUAT / np.linalg.norm(MOCAP_QUAT),
-                                             d.mocap_quat.dtype)[None])
-        d = jax.lax.fori_loop(0, self.n_settle * N_SUBSTEPS,
-                              lambda _, x: self._substep(m, x), d)
-        d = d.replace(qpos=d.qpos.at[self._finger_qadr].set(0.0))
-        d = mjx.com_pos(m, mjx.kinematics(m, d))
+        quat = jnp.asarray(MOCAP_QUAT / np.linalg.norm(MOCAP_QUAT), jnp.float32)
+        q, v, w = self._simulate(target, quat, d0.qpos, d0.qvel, d0.qacc_warmstart,
+                                 self.n_settle * N_SUBSTEPS)
+        d = self._settled_data(q, v, w)
         rng = jax.random.PRNGKey(0)
         return self._state(d, goal, rng)
 

@@ -137,7 +137,7 @@ def test_nan_in_one_run_is_flagged_and_the_others_go_on():
     assert config.learning_starts <= health.step[2] <= 300  # the first gradient steps diverge
     assert HEALTH_QUANTITIES[health.quantity[2]] in ("critic_loss", "actor_loss", "shaped_reward")
     for r in (0, 1, 3):
-        params = jax.tree_util.tree_map(lambda x: x[r], state.runs.learner.params)
+        params = jax.tree_util.tree_map(lambda x, r=r: x[r], state.runs.learner.params)
         assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(params))
     frozen = jax.tree_util.tree_map(lambda x: x[2], state.runs.learner.params.actor)
     assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(frozen))  # last finite values

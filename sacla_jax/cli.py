@@ -75,10 +75,7 @@ def cmd_train(args) -> int:
     overrides.update(methods=methods, seeds=args.seeds, seed_offset=args.seed_offset)
     if args.steps is not None:
         overrides["total_steps"] = args.steps
-    try:
-        config = preset(args.env, **overrides)
-    except TypeError as err:
-        raise SystemExit(f"--set: {err}") from None
+    config = preset(args.env, **overrides)
     out = args.out or Path("runs") / f"{config.env}-{'_'.join(methods).replace(':', '')}"
     train(config, out, overwrite=args.overwrite, progress=not args.no_progress, tensorboard=args.tensorboard)
     return 0
@@ -101,7 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
-    p = sub.add_parser("export", help="write actor, NLF and WM parameters of a run")
+    p = sub.add_parser(
+        "export",
+        help="write actor, NLF and WM parameters of a run",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sacla-jax export runs/paper\n"
+        "  sacla-jax export runs/paper --out model --checkpoint 100000\n",
+    )
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument("--out", type=Path, default=None, help="export folder (default RUN/export)")
     p.add_argument("--checkpoint", type=int, default=None, help="step to export (default latest)")

@@ -280,7 +280,7 @@ def preset(env: str, **overrides) -> Config:
     """The paper-era defaults for `env`, with overrides, validated."""
     if env not in PRESETS:
         raise ConfigError(f"env: unknown environment {env!r}; valid: {', '.join(ENV_NAMES)}")
-    return Config(**{**PRESETS[env], **overrides}).validate()
+    return Config.from_dict({**PRESETS[env], **overrides})
 
 
 # --------------------------------------------------------------------------------------

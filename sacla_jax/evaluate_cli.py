@@ -7,6 +7,7 @@ one seed). roa_points.npz holds the per-point arrays the figures are drawn from.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -23,7 +24,10 @@ STD_NOTE = "sample std over seeds (ddof=1); 0 when a method has one seed"
 def register(sub) -> None:
     p = sub.add_parser(
         "evaluate",
-        help="ROA % of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sacla-jax evaluate runs/paper\n"
+        "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n",
+        help="ROA %% of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
     )
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument(
@@ -50,7 +54,12 @@ def register(sub) -> None:
     p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
     p.set_defaults(func=cmd_evaluate)
 
-    q = sub.add_parser("plot", help="draw the paper's figures from RUN/roa.json -> RUN/figures/")
+    q = sub.add_parser(
+        "plot",
+        help="draw the paper's figures from RUN/roa.json -> RUN/figures/",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sacla-jax plot runs/paper\n  sacla-jax plot runs/paper --out figs --estimator wm_mean\n",
+    )
     q.add_argument("run", type=Path, help="run directory (run `sacla-jax evaluate RUN` first)")
     q.add_argument("--out", type=Path, default=None, help="figure folder (default RUN/figures)")
     q.add_argument(

@@ -1,0 +1,84 @@
+"""Bad input fails early with a message naming the field, value or file; nothing is lost."""
+
+import json
+
+import pytest
+
+from sacla_jax.cli import main
+from sacla_jax.config import Config, ConfigError, parse_method, preset
+
+BAD_CLI = [
+    (["train", "--env", "cartpole"], "env: unknown environment 'cartpole'"),
+    (["train", "--methods", "sacla:1.5"], "beta must lie in \\[0, 1\\]"),
+    (["train", "--methods", "sacla:abc"], "beta 'abc' is not a number"),
+    (["train", "--methods", "ppo"], "unknown method 'ppo'"),
+    (["train", "--methods", "sac:0.5"], "sac takes no beta"),
+    (["train", "--methods", ","], "methods: give at least one method"),
+    (["train", "--seeds", "0"], "seeds: must be >= 1, got 0"),
+    (["train", "--steps", "50"], "total_steps: 50 must exceed learning_starts"),
+    (["train", "--steps", "0"], "total_steps: must be >= 1"),
+    (["train", "--set", "batch_size=512", "--steps", "300"], "batch_size: 512 exceeds the buffer capacity 300"),
+    (["train", "--set", "gamma=1.5"], "gamma: must lie in \\[0.0, 1.0\\), got 1.5"),
+    (["train", "--set", "tau=0"], "tau: must lie in \\(0.0, 1.0\\]"),
+    (["train", "--set", "actor_lr=-1"], "actor_lr: must be a positive finite number"),
+    (["train", "--set", "nlf_lr=nan"], "nlf_lr: must be a number"),
+    (["train", "--set", "nlf_form=cubic"], "nlf_form: 'cubic'; allowed: abs, quadratic"),
+    (["train", "--set", "lie_estimator=median"], "lie_estimator: 'median'"),
+    (["train", "--set", "lie_samples=0"], "lie_samples: must be >= 1"),
+    (["train", "--set", "critic_hidden=[256, -1]"], "critic_hidden: need a non-empty tuple of positive ints"),
+    (["train", "--set", "batch_size=12.5"], "batch_size: must be an integer, got 12.5"),
+    (["train", "--set", "learning_rate=1"], "learning_rate: unknown config field"),
+    (["train", "--set", "eval_estimators=[\"oracle\"]"], "eval_estimators"),
+    (["train", "--set", "matmul_precision=float64"], "matmul_precision: 'float64'"),
+    (["train", "--set", "log_std_min=3"], "log_std_min: 3 must be below log_std_max"),
+    (["train", "--resume", "/nonexistent/run"], "no config.json there"),
+    (["export", "/nonexistent/run"], "no config.json"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_CLI, ids=[" ".join(a) for a, _ in BAD_CLI])
+def test_bad_cli_input_names_the_field(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # nothing may be written anywhere
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"sacla-jax {argv[0]}: error: ")
+    import re
+
+    assert re.search(message, err), err
+    assert not any(tmp_path.iterdir()), "a failed start must leave nothing behind"
+
+
+def test_config_from_dict_rejects_unknown_and_bad_fields():
+    with pytest.raises(ConfigError, match="buffer_sise: unknown config field"):
+        Config.from_dict({"buffer_sise": 10})
+    with pytest.raises(ConfigError, match="tau"):
+        Config.from_dict({**Config().to_dict(), "tau": 2.0})
+    assert Config.from_dict(json.loads(preset("fetch_reach").to_json())) == preset("fetch_reach")
+
+
+def test_method_weights():
+    assert parse_method("sac").weights == (1.0, 0.0, 0.0)
+    assert parse_method("sacla").weights == (0.5, 0.5, 0.0)
+    assert parse_method("SACLA:1").weights == (0.0, 1.0, 0.0)
+    assert parse_method("polyc:0.25").weights == (0.75, 0.0, 0.25)
+
+
+def test_corrupt_checkpoint_gives_a_clear_error(tmp_path):
+    from sacla_jax.checkpoint import CheckpointError, restore_state, save_state
+
+    state = {"a": __import__("jax").numpy.ones(3)}
+    save_state(tmp_path / "ck", 5, state)
+    for f in (tmp_path / "ck" / "5").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match=str(tmp_path / "ck")):
+        restore_state(tmp_path / "ck", state)
+    with pytest.raises(CheckpointError, match="no checkpoint folder"):
+        restore_state(tmp_path / "missing", state)
+
+
+def test_help_shows_examples(capsys):
+    for argv in (["--help"], ["train", "--help"], ["export", "--help"], ["evaluate", "--help"], ["plot", "--help"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert "examples:" in capsys.readouterr().out

@@ -11,6 +11,7 @@ Run directory layout:
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import shutil
@@ -111,8 +112,10 @@ def _mark_failures(rows: list[dict], state) -> None:
             row["failed_quantity"] = HEALTH_QUANTITIES[int(health.quantity[r])]
 
 
+@functools.lru_cache(maxsize=8)
 def _make_eval(config: Config, trainer):
-    """(state, step) -> per-run dicts of ROA % on the default grid, or None if disabled."""
+    """(state, step) -> per-run dicts of ROA % on the default grid, or None if disabled.
+    Cached like the trainer, so the same config compiles its evaluation once."""
     if not config.eval_estimators:
         return None
     from sacla_jax.roa import make_training_eval

@@ -23,3 +23,30 @@ def pendulum_rollout(pendulum):
         return jax.lax.scan(body, state, actions)[1]
 
     return jax.jit(rollout)
+
+
+# The tiny training configuration shared by the training, ROA and plotting tests: one
+# compile per test session (make_train caches the compiled program per config).
+TINY = dict(
+    total_steps=300,
+    learning_starts=100,
+    batch_size=32,
+    actor_hidden=(16,),
+    critic_hidden=(16,),
+    nlf_hidden=(8,),
+    wm_hidden=(8,),
+    log_every=150,
+    checkpoint_every=150,
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A finished run directory: sac and sacla:0.5 x 2 seeds, 300 steps (read-only for tests)."""
+    from sacla_jax.config import preset
+    from sacla_jax.run import train
+
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    train(config, out, progress=False, log=lambda *a: None)
+    return out

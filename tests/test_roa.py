@@ -179,21 +179,6 @@ def test_fetch_grids():
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    from sacla_jax.config import preset
-    from sacla_jax.run import train
-
-    out = tmp_path_factory.mktemp("roa") / "run"
-    config = preset(
-        "pendulum", total_steps=300, learning_starts=100, batch_size=32, actor_hidden=(16,),
-        critic_hidden=(16,), nlf_hidden=(8,), wm_hidden=(8,), log_every=150, checkpoint_every=150,
-        methods=("sac", "sacla:0.5"), seeds=2,
-    )
-    train(config, out, progress=False, log=lambda *a: None)
-    return out
-
-
-@pytest.fixture(scope="module")
 def evaluated(tiny_run):
     from sacla_jax.cli import main
 

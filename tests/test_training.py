@@ -11,27 +11,9 @@ import pytest
 from sacla_jax.config import preset
 from sacla_jax.run import train
 from sacla_jax.trainer import make_train, run_keys
+from tests.conftest import TINY
 
-TINY = dict(
-    total_steps=300,
-    learning_starts=100,
-    batch_size=32,
-    actor_hidden=(16,),
-    critic_hidden=(16,),
-    nlf_hidden=(8,),
-    wm_hidden=(8,),
-    log_every=150,
-    checkpoint_every=150,
-)
 quiet = dict(progress=False, log=lambda *a: None)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
-    train(config, out, **quiet)
-    return out
 
 
 def test_vmapped_run_equals_run_alone(tiny_run):

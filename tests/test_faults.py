@@ -1,0 +1,109 @@
+"""Faults with real processes (slow: `make test-slow`): SIGKILL at a random moment leaves
+the last checkpoint intact and --resume finishes with the same metrics as an uninterrupted
+run; SIGINT checkpoints and exits cleanly; sharding over 4 host devices changes nothing."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ARGS = [
+    "--env", "pendulum", "--methods", "sac,sacla:0.5", "--steps", "600", "--no-progress",
+    "--set", "learning_starts=100", "--set", "batch_size=32", "--set", "actor_hidden=[16]",
+    "--set", "critic_hidden=[16]", "--set", "nlf_hidden=[8]", "--set", "wm_hidden=[8]",
+    "--set", "log_every=100", "--set", "checkpoint_every=100", "--set", "eval_estimators=[]",
+]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(out: Path, *extra: str, env=None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "sacla_jax", "train", *ARGS, "--out", str(out), *extra],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+
+
+def _wait_for_checkpoint(out: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        ckpts = out / "checkpoints"
+        if ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir()):
+            return
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(0.2)
+    raise AssertionError("no checkpoint appeared")
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
+    reference = _cli(tmp_path / "ref")
+    assert reference.wait(timeout=600) == 0, reference.stdout.read()
+
+    victim = _cli(tmp_path / "killed")
+    _wait_for_checkpoint(tmp_path / "killed", victim)
+    time.sleep(random.uniform(0.0, 3.0))
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+
+    from sacla_jax.checkpoint import latest_step
+
+    step = latest_step(tmp_path / "killed" / "checkpoints")
+    assert step is not None and step < 600
+    resumed = subprocess.run(
+        [sys.executable, "-m", "sacla_jax", "train", "--resume", str(tmp_path / "killed"), "--no-progress"],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert f"resumed {tmp_path / 'killed'} at step" in resumed.stdout
+    ref = (tmp_path / "ref" / "metrics.jsonl").read_text()
+    assert (tmp_path / "killed" / "metrics.jsonl").read_text() == ref
+
+
+@pytest.mark.slow
+def test_sigint_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    proc = _cli(tmp_path / "run")
+    _wait_for_checkpoint(tmp_path / "run", proc)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, output
+    assert "interrupted at step" in output and "--resume" in output
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    from sacla_jax.checkpoint import latest_step
+
+    assert latest_step(tmp_path / "run" / "checkpoints") == rows[-1]["step"]
+    assert not (tmp_path / "run" / "summary.json").exists()
+
+
+SHARD_SCRIPT = """
+import sys, numpy as np, jax
+from sacla_jax.config import preset
+from sacla_jax.trainer import make_train, run_keys
+config = preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=1, total_steps=400,
+                learning_starts=100, batch_size=32, actor_hidden=(16,), critic_hidden=(16,),
+                nlf_hidden=(8,), wm_hidden=(8,), eval_estimators=())
+trainer = make_train(config)
+state, _ = trainer.run_chunk(trainer.init(run_keys(config)), 200)
+leaves = jax.tree_util.tree_leaves(jax.device_get(state.runs.learner.params))
+np.savez(sys.argv[1], devices=trainer.mesh.devices.size, *[x[:3] for x in leaves])
+"""
+
+
+@pytest.mark.slow
+def test_sharded_over_4_devices_equals_one_device(tmp_path):
+    results = {}
+    for count in (1, 4):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}"}
+        out = tmp_path / f"d{count}.npz"
+        subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out)], cwd=REPO, env=env, check=True, timeout=600)
+        results[count] = np.load(out)
+    assert int(results[1]["devices"]) == 1 and int(results[4]["devices"]) == 3  # 3 runs: never more devices
+    for key in results[1].files:
+        if key != "devices":
+            np.testing.assert_allclose(results[1][key], results[4][key], rtol=1e-5, atol=1e-5)

@@ -42,6 +42,13 @@ def _train_parser(sub) -> None:
         metavar="FIELD=VALUE",
         help="override any config field, e.g. --set nlf_lr=1e-3 --set lie_samples=8",
     )
+    p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="FIELD=V1,V2,...",
+        help="hyperparameter grid in the same program, e.g. --sweep nlf_lr=1e-4,1e-3 --sweep tau=0.005,0.02",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.add_argument(
         "--tensorboard", action="store_true", help="also write TensorBoard event files (RUN/tensorboard/)"
@@ -59,7 +66,7 @@ def _parse_value(text: str):
 
 
 def cmd_train(args) -> int:
-    from sacla_jax.config import parse_methods, preset
+    from sacla_jax.config import ConfigError, parse_methods, preset
     from sacla_jax.run import train
 
     if args.resume is not None:
@@ -71,6 +78,17 @@ def cmd_train(args) -> int:
         if not sep:
             raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
         overrides[field.strip()] = _parse_value(value)
+    sweep = []
+    for item in args.sweep:
+        field, sep, values = item.partition("=")
+        try:
+            sweep.append((field.strip(), tuple(float(v) for v in values.split(",") if v.strip())))
+        except ValueError:
+            raise ConfigError(f"sweep: {item!r}: values must be numbers, e.g. nlf_lr=1e-4,1e-3") from None
+        if not sep:
+            raise ConfigError(f"sweep: {item!r}: expected FIELD=V1,V2,...")
+    if sweep:
+        overrides["sweep"] = tuple(sweep)
     methods = tuple(m.label for m in parse_methods(args.methods))
     overrides.update(methods=methods, seeds=args.seeds, seed_offset=args.seed_offset)
     if args.steps is not None:

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 ENV_NAMES = ("pendulum", "fetch_reach")
+SWEEPABLE = ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "gamma", "tau")
 NLF_FORMS = ("abs", "quadratic")
 LIE_ESTIMATORS = ("sample", "mean")
 
@@ -125,6 +126,9 @@ class Config:
     matmul_precision: str = "highest"
     # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
     max_devices: int = 0
+    # Hyperparameter grid, one program: ((field, (v1, v2, ...)), ...) over SWEEPABLE fields.
+    # Runs = methods x every combination x seeds; a run's label carries its combination.
+    sweep: tuple = ()
 
     # ---------------------------------------------------------------- derived
     @property
@@ -132,8 +136,16 @@ class Config:
         return parse_methods(self.methods)
 
     @property
+    def sweep_points(self) -> list[dict[str, float]]:
+        """Every combination of the sweep grid ([{}] without a sweep)."""
+        points = [{}]
+        for field, values in self.sweep:
+            points = [{**p, field: float(v)} for p in points for v in values]
+        return points
+
+    @property
     def num_runs(self) -> int:
-        return len(self.methods) * self.seeds
+        return len(self.methods) * len(self.sweep_points) * self.seeds
 
     @property
     def buffer_capacity(self) -> int:
@@ -143,15 +155,18 @@ class Config:
         """One row per run, method-major: index, method label, beta, seed."""
         rows = []
         for method in self.method_objs:
-            for s in range(self.seeds):
-                rows.append(
-                    {
-                        "run": len(rows),
-                        "method": method.label,
-                        "beta": method.beta,
-                        "seed": self.seed_offset + s,
-                    }
-                )
+            for point in self.sweep_points:
+                suffix = "".join(f" {k}={v:g}" for k, v in point.items())
+                for s in range(self.seeds):
+                    rows.append(
+                        {
+                            "run": len(rows),
+                            "method": method.label + suffix,
+                            "beta": method.beta,
+                            "seed": self.seed_offset + s,
+                            **point,
+                        }
+                    )
         return rows
 
     # ---------------------------------------------------------------- validation
@@ -213,6 +228,7 @@ class Config:
             raise ConfigError(
                 f"eval_estimators: {self.eval_estimators!r}; allowed: a tuple of wm_sample, wm_mean, true"
             )
+        _check_sweep(self.sweep)
         if self.matmul_precision not in ("default", "high", "highest"):
             raise ConfigError(
                 f"matmul_precision: {self.matmul_precision!r}; allowed: default, high, highest"
@@ -235,11 +251,35 @@ class Config:
         values = {}
         for name, value in data.items():
             default = fields[name].default
-            values[name] = tuple(value) if isinstance(default, tuple) else value
+            if name == "sweep":  # JSON lists back to nested tuples
+                value = tuple((f, tuple(v)) for f, v in value) if isinstance(value, list | tuple) else value
+            values[name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
         return cls(**values).validate()
 
     def replace(self, **changes) -> Config:
         return dataclasses.replace(self, **changes).validate()
+
+
+def _check_sweep(sweep) -> None:
+    if not isinstance(sweep, tuple):
+        raise ConfigError(f"sweep: need ((field, (values...)), ...), got {sweep!r}")
+    seen = set()
+    for item in sweep:
+        if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[1], tuple | list)):
+            raise ConfigError(f"sweep: need (field, (values...)) pairs, got {item!r}")
+        field, values = item
+        if field not in SWEEPABLE:
+            raise ConfigError(f"sweep: {field!r} cannot be swept; sweepable: {', '.join(SWEEPABLE)}")
+        if field in seen or not values:
+            raise ConfigError(f"sweep: {field!r} given twice or with no values")
+        seen.add(field)
+        for v in values:
+            if field in ("gamma",):
+                _in_range(f"sweep {field}", v, 0.0, 1.0, include_high=False)
+            elif field == "tau":
+                _in_range(f"sweep {field}", v, 0.0, 1.0, include_low=False)
+            else:
+                _positive_float(f"sweep {field}", v)
 
 
 def _int_at_least(name: str, value: Any, low: int) -> None:
@@ -302,18 +342,14 @@ class RunHyperparams(NamedTuple):
 
 def run_hyperparams(config: Config) -> RunHyperparams:
     """Stacked per-run hyperparameters, method-major (matches Config.runs())."""
-    weights = [m.weights for m in config.method_objs for _ in range(config.seeds)]
+    rows = config.runs()
+    methods = {m.label: m for m in config.method_objs}
+    weights = [methods[r["method"].split(" ")[0]].weights for r in rows]
     w = jnp.asarray(weights, jnp.float32)
-    full = lambda value: jnp.full((len(weights),), value, jnp.float32)
+    per_run = lambda field: jnp.asarray([r.get(field, getattr(config, field)) for r in rows], jnp.float32)
     return RunHyperparams(
         w_r=w[:, 0],
         w_L=w[:, 1],
         w_P=w[:, 2],
-        gamma=full(config.gamma),
-        tau=full(config.tau),
-        actor_lr=full(config.actor_lr),
-        critic_lr=full(config.critic_lr),
-        alpha_lr=full(config.alpha_lr),
-        nlf_lr=full(config.nlf_lr),
-        wm_lr=full(config.wm_lr),
+        **{field: per_run(field) for field in SWEEPABLE},
     )

@@ -276,16 +276,18 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
 def enable_compile_cache() -> Path | None:
     """Persistent XLA compilation cache: a second run of the same shapes skips compiling.
 
-    Folder: $SACLA_JAX_CACHE, else $XDG_CACHE_HOME/sacla_jax/xla, else ~/.cache/sacla_jax/xla;
-    SACLA_JAX_CACHE=off disables it.
+    On by default on accelerators. On the CPU backend of jaxlib 0.10 loading cached
+    executables aborted the test process (reproducible, not with the cache off), so there it
+    is opt-in: set SACLA_JAX_CACHE=DIR (or =on for the default folder). Default folder:
+    $XDG_CACHE_HOME/sacla_jax/xla, else ~/.cache/sacla_jax/xla; SACLA_JAX_CACHE=off disables it.
     """
     import os
 
     setting = os.environ.get("SACLA_JAX_CACHE", "")
-    if setting.lower() in ("off", "0", "none"):
+    if setting.lower() in ("off", "0", "none") or (not setting and jax.default_backend() == "cpu"):
         return None
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sacla_jax" / "xla"
-    folder = Path(setting) if setting else base
+    folder = base if setting.lower() in ("", "on", "1") else Path(setting)
     folder.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

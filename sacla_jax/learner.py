@@ -112,84 +112,83 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
     def v_fn(nlf_params):
         return lambda x, g: nets.nlf.apply(nlf_params, x, g)
 
-    def update(state: LearnerState, batch: Transition, hp: RunHyperparams, key):
-        p, opt = state
-        k_pi, k_wm, k_next, k_new = jax.random.split(key, 4)
-        x = batch.obs
-        g = equilibrium(x)
+    def wm_draws(wm_params, x, u, noise_key):
+        """WM next-state draws for (x, u); the same noise_key gives the same noise."""
+        mean, log_std = nets.wm.apply(wm_params, x, u)
+        return jax.lax.stop_gradient(lyapunov.sample_next_states(mean, log_std, noise_key, **lie_kwargs))
 
-        # On-policy Lie derivative from off-policy states: u ~ pi(x), x~' ~ f_xi(x, u).
-        u = jax.lax.stop_gradient(nets.actor.apply(p.actor, x).sample(seed=k_pi))
-        noise_key = k_wm  # the same draws are reused after the NLF/WM update
+    def nlf_step(p, opt, hp, x, g, draws):
+        """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
 
-        def wm_draws(wm_params):
-            mean, log_std = nets.wm.apply(wm_params, x, u)
-            draws = lyapunov.sample_next_states(mean, log_std, noise_key, **lie_kwargs)
-            return jax.lax.stop_gradient(draws)
-
-        draws = wm_draws(p.wm)
-
-        # 1. NLF: minimise the Lyapunov risk, gradients through V(x~') and V(x).
-        def nlf_loss(nlf_params):
+        def loss(nlf_params):
             lie = lyapunov.lie_derivative(v_fn(nlf_params), x, g, draws)
-            v_goal = nets.nlf.apply(nlf_params, g, g)
-            return lyapunov.lyapunov_risk(lie, v_goal), lie
+            return lyapunov.lyapunov_risk(lie, nets.nlf.apply(nlf_params, g, g)), lie
 
-        (nlf_loss_value, lie_old), nlf_grads = jax.value_and_grad(nlf_loss, has_aux=True)(p.nlf)
-        nlf_params, nlf_opt = _apply(p.nlf, nlf_grads, opt.nlf, hp.nlf_lr)
+        (value, lie), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
+        params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
+        return params, opt_state, value, lie
 
-        # 2. WM: Gaussian NLL on the replayed transitions.
-        def wm_loss(wm_params):
-            mean, log_std = nets.wm.apply(wm_params, x, batch.action)
+    def wm_step(p, opt, hp, batch):
+        """2. Gaussian NLL on the replayed transitions."""
+
+        def loss(wm_params):
+            mean, log_std = nets.wm.apply(wm_params, batch.obs, batch.action)
             return gaussian_nll(mean, log_std, batch.next_obs)
 
-        wm_loss_value, wm_grads = jax.value_and_grad(wm_loss)(p.wm)
-        wm_params, wm_opt = _apply(p.wm, wm_grads, opt.wm, hp.wm_lr)
+        value, grads = jax.value_and_grad(loss)(p.wm)
+        params, opt_state = _apply(p.wm, grads, opt.wm, hp.wm_lr)
+        return params, opt_state, value
 
-        # Shaped reward with the NLF and WM as just updated.
-        v_new = v_fn(nlf_params)
-        lie = lyapunov.lie_derivative(v_new, x, g, wm_draws(wm_params))
-        v_goal = v_new(g, g)
-        reward = lyapunov.shaped_reward(batch.reward, lie, v_goal, hp.w_r, hp.w_L, hp.w_P)
-        reward = jax.lax.stop_gradient(reward)
-
-        # 3. Critics.
+    def critic_step(p, opt, hp, batch, reward, key):
+        """3. Twin critics on the shaped reward; only `terminated` stops bootstrapping."""
         alpha = jnp.exp(p.log_alpha)
-        next_action, next_logp = nets.actor.apply(p.actor, batch.next_obs).sample_and_log_prob(
-            seed=k_next
+        next_action, next_logp = nets.actor.apply(p.actor, batch.next_obs).sample_and_log_prob(seed=key)
+        next_q = nets.critic.apply(p.critic_target, batch.next_obs, next_action)
+        target = sac.critic_target(next_q, next_logp, reward, batch.terminated, alpha, hp.gamma)
+
+        def loss(critic_params):
+            return sac.critic_loss(nets.critic.apply(critic_params, batch.obs, batch.action), target)
+
+        value, grads = jax.value_and_grad(loss)(p.critic)
+        params, opt_state = _apply(p.critic, grads, opt.critic, hp.critic_lr)
+        return params, opt_state, value
+
+    def actor_step(p, opt, hp, x, critic_params, key):
+        """4. Actor against the updated critics."""
+        alpha = jnp.exp(p.log_alpha)
+
+        def loss(actor_params):
+            action, logp = nets.actor.apply(actor_params, x).sample_and_log_prob(seed=key)
+            return sac.actor_loss(nets.critic.apply(critic_params, x, action), logp, alpha), logp
+
+        (value, logp), grads = jax.value_and_grad(loss, has_aux=True)(p.actor)
+        params, opt_state = _apply(p.actor, grads, opt.actor, hp.actor_lr)
+        return params, opt_state, value, logp
+
+    def alpha_step(p, opt, hp, logp):
+        """5. Temperature, towards the target entropy -|A|."""
+        grad = jax.grad(sac.temperature_loss)(p.log_alpha, jax.lax.stop_gradient(logp), target_entropy)
+        return _apply(p.log_alpha, grad, opt.alpha, hp.alpha_lr)
+
+    def update(state: LearnerState, batch: Transition, hp: RunHyperparams, key):
+        p, opt = state
+        k_pi, k_noise, k_next, k_new = jax.random.split(key, 4)
+        x = batch.obs
+        g = equilibrium(x)
+        # On-policy Lie derivative from off-policy states: u ~ pi(x), x~' ~ f_xi(x, u).
+        u = jax.lax.stop_gradient(nets.actor.apply(p.actor, x).sample(seed=k_pi))
+
+        nlf_params, nlf_opt, nlf_loss, lie_old = nlf_step(p, opt, hp, x, g, wm_draws(p.wm, x, u, k_noise))
+        wm_params, wm_opt, wm_loss = wm_step(p, opt, hp, batch)
+        # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
+        v_new = v_fn(nlf_params)
+        lie = lyapunov.lie_derivative(v_new, x, g, wm_draws(wm_params, x, u, k_noise))
+        reward = jax.lax.stop_gradient(
+            lyapunov.shaped_reward(batch.reward, lie, v_new(g, g), hp.w_r, hp.w_L, hp.w_P)
         )
-        target = sac.critic_target(
-            nets.critic.apply(p.critic_target, batch.next_obs, next_action),
-            next_logp,
-            reward,
-            batch.terminated,
-            alpha,
-            hp.gamma,
-        )
-
-        def critic_loss(critic_params):
-            return sac.critic_loss(nets.critic.apply(critic_params, x, batch.action), target)
-
-        critic_loss_value, critic_grads = jax.value_and_grad(critic_loss)(p.critic)
-        critic_params, critic_opt = _apply(p.critic, critic_grads, opt.critic, hp.critic_lr)
-
-        # 4. Actor, against the updated critics.
-        def actor_loss(actor_params):
-            action, logp = nets.actor.apply(actor_params, x).sample_and_log_prob(seed=k_new)
-            q = nets.critic.apply(critic_params, x, action)
-            return sac.actor_loss(q, logp, alpha), logp
-
-        (actor_loss_value, logp), actor_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            p.actor
-        )
-        actor_params, actor_opt = _apply(p.actor, actor_grads, opt.actor, hp.actor_lr)
-
-        # 5. Temperature, towards the target entropy -|A|.
-        alpha_loss, alpha_grad = jax.value_and_grad(sac.temperature_loss)(
-            p.log_alpha, jax.lax.stop_gradient(logp), target_entropy
-        )
-        log_alpha, alpha_opt = _apply(p.log_alpha, alpha_grad, opt.alpha, hp.alpha_lr)
-
+        critic_params, critic_opt, critic_loss = critic_step(p, opt, hp, batch, reward, k_next)
+        actor_params, actor_opt, actor_loss, logp = actor_step(p, opt, hp, x, critic_params, k_new)
+        log_alpha, alpha_opt = alpha_step(p, opt, hp, logp)
         # 6. Target networks (Polyak).
         critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
 
@@ -198,11 +197,11 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
             OptStates(actor_opt, critic_opt, nlf_opt, wm_opt, alpha_opt),
         )
         metrics = {
-            "critic_loss": critic_loss_value,
-            "actor_loss": actor_loss_value,
-            "nlf_loss": nlf_loss_value,
-            "wm_loss": wm_loss_value,
-            "alpha": alpha,
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "nlf_loss": nlf_loss,
+            "wm_loss": wm_loss,
+            "alpha": jnp.exp(p.log_alpha),
             "entropy": -jnp.mean(logp),
             "mean_v": jnp.mean(v_fn(p.nlf)(x, g)),
             "neg_lie_share": jnp.mean(lie_old < 0),

@@ -15,7 +15,6 @@ import logging
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -71,8 +70,10 @@ def restore_state(directory: Path, like, step: int | None = None):
             restored = mngr.restore(step, args=ocp.args.StandardRestore(stored_like))
         except Exception as err:  # orbax raises many types; name the file instead
             raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
+    # Host copies (numpy): independent of how orbax placed its arrays. Eager indexing of
+    # orbax-restored jax arrays aborted inside XLA's CPU gather in the full test suite.
     leaves = [
-        restored[k] if k in restored else jnp.zeros(v.shape, v.dtype) for k, v in target.items()
+        np.array(restored[k]) if k in restored else np.zeros(v.shape, v.dtype) for k, v in target.items()
     ]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), step
 

@@ -8,6 +8,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from sacla_jax.checkpoint import CheckpointError, restore_state, write_json_atomic
@@ -84,7 +85,7 @@ def load(path: Path, run: int = 0) -> Model:
             tree = ckpt.restore((path / "params").absolute())
     except Exception as err:
         raise CheckpointError(f"{path / 'params'} is unreadable: {err}") from None
-    pick = jax.tree_util.tree_map(lambda x: jnp.asarray(x[run]), tree)
+    pick = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[run]), tree)  # host copy, see checkpoint.py
 
     @jax.jit
     def policy(obs):

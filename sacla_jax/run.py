@@ -203,7 +203,9 @@ def train(
     state = trainer.init(run_keys(config))
     step = 0
     if resume and latest_step(out / "checkpoints") is not None:
-        state, step = restore_state(out / "checkpoints", state)
+        restored, step = restore_state(out / "checkpoints", state)
+        # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
+        state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
         _truncate_metrics(out / "metrics.jsonl", step)
         log(f"resumed {out} at step {step}")
     runs = config.runs()

@@ -137,3 +137,14 @@ def test_runs_are_sharded_over_the_host_devices(tiny_run):
     assert trainer.mesh.devices.size == min(len(jax.devices()), 4)
     odd = make_train(preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=1, **TINY))
     assert odd.num_padded % odd.mesh.devices.size == 0 and odd.num_padded >= 3
+
+
+def test_tensorboard_event_files_per_run(tmp_path):
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    train(config, tmp_path / "tb", tensorboard=True, **quiet)
+    folders = sorted(p.name for p in (tmp_path / "tb" / "tensorboard").iterdir())
+    assert folders == ["run000_sac_seed0", "run001_sac_seed1", "run002_sacla0.5_seed0", "run003_sacla0.5_seed1"]
+    for folder in (tmp_path / "tb" / "tensorboard").iterdir():
+        events = list(folder.glob("events.out.tfevents.*"))
+        assert len(events) == 1 and events[0].stat().st_size > 200
+        assert b"critic_loss" in events[0].read_bytes() and b"episode_return" in events[0].read_bytes()

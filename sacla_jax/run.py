@@ -278,9 +278,9 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
 def enable_compile_cache() -> Path | None:
     """Persistent XLA compilation cache: a second run of the same shapes skips compiling.
 
-    On by default on accelerators. On the CPU backend of jaxlib 0.10 loading cached
-    executables aborted the test process (reproducible, not with the cache off), so there it
-    is opt-in: set SACLA_JAX_CACHE=DIR (or =on for the default folder). Default folder:
+    On by default on accelerators; opt-in on the CPU (SACLA_JAX_CACHE=DIR, or =on for the
+    default folder), where it was turned off while chasing a test-suite abort (traced to
+    indexing orbax-restored arrays) and has not been re-verified since. Default folder:
     $XDG_CACHE_HOME/sacla_jax/xla, else ~/.cache/sacla_jax/xla; SACLA_JAX_CACHE=off disables it.
     """
     import os

@@ -58,5 +58,6 @@ def test_wm_nll_falls_and_one_step_error_is_small(pendulum):
     mean, _ = wm.apply(params, obs[test], act[test])
     err = np.abs(np.asarray(mean - nxt[test])).mean(0)
     scale = np.asarray(nxt[test]).std(0)
-    # Measured: error about 1-3% of each coordinate's spread (README).
+    # Measured: mean error 6.0%, 1.8%, 1.0%, 0.7% of the spread of x, theta, x_dot, theta_dot
+    # (held-out NLL 7.4 -> -13.1).
     assert np.all(err < 0.1 * scale), (err, scale)

@@ -23,7 +23,7 @@ Changes to the model for MJX, all made in Python below (`mjx_model`), each with 
 The substep (`make_step`) is MJX's pipeline with three replacements: the finger-table
 contacts (`_TableContacts`: finger boxes against the finite table box, instead of MJX's
 convex collision against an infinite plane), the weld's J-dot term (`_WeldJdot`), and a
-dense unrolled Newton solver (`_newton`) with the Euler step, instead of MJX's solver.
+dense unrolled Newton solver (`envs.newton.newton`) with the Euler step, instead of MJX's solver.
 The loops carry only (qpos, qvel, warm start), and so does `State.pipeline_state`.
 """
 
@@ -38,6 +38,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
+
+from envs.newton import newton
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
@@ -201,7 +203,7 @@ def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
     # to < 1e-6 m of grip_pos over our test episodes, 2 do not (2.5e-2 m when pushing into
     # the table), 1 is far off (0.4 m). Under vmap MJX runs every lane to the iteration
     # cap, so the cap is the cost: 3 iterations. (These options are for mjx.step; the env
-    # itself runs its own unrolled Newton solver, `_newton`, with the same 3 iterations
+    # itself runs its own unrolled Newton solver, `envs.newton.newton`, with the same 3 iterations
     # and `ls_iterations` exact line-search steps: 3/1 and 3/3 give the same parity
     # errors, 2 iterations 1.2e-2 m pushing into the table, 1 lets it pass through.)
     m.opt.iterations = iterations
@@ -304,58 +306,6 @@ class _WeldJdot:
         return d.tree_replace({"_impl.efc_aref": aref})
 
 
-def _newton(M, qfrc_smooth, qacc_smooth, J, D, aref, ne, qacc_warm, iterations, ls_steps):
-    """C MuJoCo's Newton solver (pyramidal cones, no friction loss), dense and unrolled.
-
-    Minimises 0.5 (a - a0)' M (a - a0) + 0.5 sum_i D_i (J_i a - aref_i)^2 over the active
-    rows (equality rows always; limit and contact rows while J_i a - aref_i < 0), starting
-    from the cheaper of the warm start and a0 as C and MJX do. Each iteration takes the
-    Newton step of the current active set and an exact line search on the piecewise
-    quadratic (`ls_steps` 1-D Newton steps; the best of the candidates is kept). No
-    while loops: MJX's solver is a while loop over a ~40-field context, which on this CPU
-    costs ~200 us per substep at batch 1 (85% of the substep)."""
-    eq = jnp.arange(J.shape[0]) < ne
-
-    def parts(qacc):
-        jar = J @ qacc - aref
-        act = eq | (jar < 0)
-        return jar, act
-
-    def cost(qacc):
-        jar, act = parts(qacc)
-        return (0.5 * (M @ qacc - qfrc_smooth) @ (qacc - qacc_smooth)
-                + 0.5 * jnp.sum(D * jar * jar * act))
-
-    qacc = jnp.where(cost(qacc_warm) < cost(qacc_smooth), qacc_warm, qacc_smooth)
-    for _ in range(iterations):
-        jar, act = parts(qacc)
-        ma = M @ qacc
-        grad = ma - qfrc_smooth + J.T @ (D * jar * act)
-        h = M + J.T @ ((D * act)[:, None] * J)
-        p = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), grad)
-        jv, g1, g2 = J @ p, p @ (ma - qfrc_smooth), p @ (M @ p)
-        c0 = 0.5 * (ma - qfrc_smooth) @ (qacc - qacc_smooth)
-
-        def line(alpha, jar=jar, jv=jv, c0=c0, g1=g1, g2=g2):
-            j = jar + alpha * jv
-            a = eq | (j < 0)
-            f = c0 + alpha * g1 + 0.5 * alpha * alpha * g2 + 0.5 * jnp.sum(D * j * j * a)
-            return f, g1 + alpha * g2 + jnp.sum(a * D * j * jv), g2 + jnp.sum(a * D * jv * jv)
-
-        best_a, best_f = jnp.zeros(()), line(0.0)[0]
-        alpha = jnp.ones(())
-        for _ in range(ls_steps):
-            f, d1, d2 = line(alpha)
-            better = f < best_f
-            best_a, best_f = jnp.where(better, alpha, best_a), jnp.where(better, f, best_f)
-            alpha = alpha - d1 / jnp.maximum(d2, 1e-12)
-        f = line(alpha)[0]
-        best_a = jnp.where(f < best_f, alpha, best_a)
-        qacc = qacc + best_a * p
-    jar, act = parts(qacc)
-    return qacc, J.T @ (-D * jar * act)
-
-
 TABLE_CENTER = np.array([1.3, 0.75, 0.2])  # table0 body position
 TABLE_HALF = np.array([0.25, 0.35, 0.2])  # table0 box half-sizes
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
@@ -410,7 +360,7 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
     -> the same, for a Data `d_base` holding the mocap target. MJX's pipeline for the
     position and velocity stages (minus the stages this model does not use: tendons,
     cameras, actuators), C MuJoCo's weld reference term (see _WeldJdot), then a dense
-    unrolled Newton solver (`_newton`) and the Euler step with implicit joint damping.
+    unrolled Newton solver (`envs.newton.newton`) and the Euler step with implicit joint damping.
     Only hinge and slide joints, so qpos integrates as qpos + h qvel."""
     from mujoco.mjx._src import collision_driver, constraint, passive, smooth
 
@@ -436,7 +386,7 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
         M = d._impl.M
         qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_applied
         qacc_smooth = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), qfrc_smooth)
-        qacc, qfrc_c = _newton(M, qfrc_smooth, qacc_smooth, d._impl.efc_J, d._impl.efc_D,
+        qacc, qfrc_c = newton(M, qfrc_smooth, qacc_smooth, d._impl.efc_J, d._impl.efc_D,
                                d._impl.efc_aref, d._impl.ne, w, iterations, ls_steps)
         qacc_e = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M + damp),
                                             qfrc_smooth + qfrc_c)

@@ -7,13 +7,18 @@ qpos, qvel = 0 + U(-0.01, 0.01). Actions arrive in [-1, 1] and are scaled to the
 actuator's ctrlrange [-3, 3] here (MuJoCo would clamp to it anyway).
 """
 
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
+from mujoco.mjx._src import forward as mjx_forward
+
+from envs.newton import newton
 
 XML_PATH = Path(__file__).parent / "assets" / "pendulum" / "inverted_pendulum.xml"
 
@@ -30,17 +35,21 @@ class InvertedPendulum(Env):
     # and velocity are not part of the task, so g keeps them from the state itself.
     equilibrium_columns = (1, 3)
 
-    def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4):
+    def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled"):
+        if solver not in ("unrolled", "mjx"):
+            raise ValueError(f"solver must be 'unrolled' or 'mjx', got {solver!r}")
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
         # The only constraints are the two joint limits: Newton is exact in one step without
         # an active limit and, measured against Gymnasium over the parity sequences, gives
         # the same states with 2 iterations and 4 line-search steps as with the defaults
-        # (100 / 50) when a limit is active (1 iteration does not). On a GPU every solver
-        # loop iteration costs a device-to-host sync: the defaults made one env step ~10 ms.
+        # (100 / 50) when a limit is active (1 iteration does not).
         self.mj_model.opt.iterations = solver_iterations
         self.mj_model.opt.ls_iterations = ls_iterations
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
+        # "unrolled" (default): MJX's stages with our loop-free solver and RK4 (see
+        # `envs.newton`); "mjx": mjx.step itself, kept as the reference the tests compare to.
+        self._physics_step = self._unrolled_step if solver == "unrolled" else partial(mjx.step, self.mjx_model)
 
     @property
     def observation_size(self) -> int:
@@ -86,7 +95,8 @@ class InvertedPendulum(Env):
     def step(self, state: State, action: jax.Array) -> State:
         ctrl = jnp.clip(action, -1.0, 1.0) * self.action_scale
         data = state.pipeline_state.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data)
+        for _ in range(self.frame_skip):  # unrolled: a loop here would be a GPU sync per substep
+            data = self._physics_step(data)
         obs = self._obs(data)
         steps = state.info["steps"] + 1
         terminated = jnp.logical_or(~jnp.all(jnp.isfinite(obs)), jnp.abs(obs[1]) > self.theta_limit)
@@ -102,6 +112,38 @@ class InvertedPendulum(Env):
         return state.replace(
             pipeline_state=data, obs=obs, reward=jnp.ones((), jnp.float32), done=done, info=info
         )
+
+    def _forward(self, d):
+        """mjx.forward for this model, with `envs.newton.newton` as the constraint solver."""
+        m, opt = self.mjx_model, self.mj_model.opt
+        d = mjx_forward.fwd_position(m, d)
+        d = mjx_forward.fwd_velocity(m, d)
+        d = mjx_forward.fwd_actuation(m, d)
+        d = mjx_forward.fwd_acceleration(m, d)
+        impl = d._impl
+        qacc, qfrc_constraint = newton(impl.M, d.qfrc_smooth, d.qacc_smooth, impl.efc_J, impl.efc_D,
+                                       impl.efc_aref, impl.ne, d.qacc_warmstart, opt.iterations,
+                                       opt.ls_iterations)
+        return d.replace(qacc=qacc, qfrc_constraint=qfrc_constraint)
+
+    def _unrolled_step(self, d):
+        """mjx.step with the RK4 integrator (MJX's `rungekutta4`, stage by stage), loop-free.
+
+        Only slide and hinge joints, so positions integrate as qpos + h qvel."""
+        h = self.mj_model.opt.timestep
+        a, b = np.diag(mjx_forward._RK4_A), mjx_forward._RK4_B
+        stage_time = np.tril(mjx_forward._RK4_A).sum(axis=0) * h
+        d = d0 = self._forward(d)
+        qvel, qacc, act_dot = (b[0] * x for x in (d0.qvel, d0.qacc, d0.act_dot))
+        kqvel = d0.qvel
+        for i in range(3):
+            d = d.replace(qpos=d0.qpos + h * a[i] * kqvel, qvel=d0.qvel + h * a[i] * d.qacc,
+                          act=d0.act + h * a[i] * d.act_dot, time=d0.time + stage_time[i])
+            kqvel = d.qvel
+            d = self._forward(d)
+            qvel, qacc, act_dot = qvel + b[i + 1] * kqvel, qacc + b[i + 1] * d.qacc, act_dot + b[i + 1] * d.act_dot
+        d = d.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
+        return mjx_forward._advance(self.mjx_model, d, act_dot, qacc, qvel)
 
     @staticmethod
     def _obs(data) -> jax.Array:

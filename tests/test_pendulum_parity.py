@@ -118,3 +118,24 @@ def test_unknown_env_name_lists_valid_names():
 
     with pytest.raises(ValueError, match="pendulum.*fetch_reach"):
         envs.make("cartpole")
+
+
+def test_unrolled_solver_matches_mjx_step(pendulum):
+    """Our loop-free solver + RK4 against mjx.step's own (while-loop) solver, one env step
+    from states on and past both joint limits (cart |x| up to 1.05, pole up to 1.7 rad)."""
+    from envs.pendulum import InvertedPendulum
+
+    reference = InvertedPendulum(solver="mjx")
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.uniform([-1.05, -1.7, -3, -5], [1.05, 1.7, 3, 5], (256, 4)), jnp.float32)
+    action = jnp.asarray(rng.uniform(-1, 1, (256, 1)), jnp.float32)
+    ours = jax.jit(jax.vmap(lambda o, a: pendulum.step(pendulum.reset_to(o), a).obs))(obs, action)
+    theirs = jax.jit(jax.vmap(lambda o, a: reference.step(reference.reset_to(o), a).obs))(obs, action)
+    on_limit = (np.abs(obs[:, 0]) > 0.95) | (np.abs(obs[:, 1]) > 1.5)
+    assert on_limit.sum() > 30  # the sample does exercise the limit constraints
+    # Measured: 1.0e-4 (a velocity, on a limit: float32 solves of an active limit differ
+    # in the last bits, as against C MuJoCo, see TOL_ON_LIMIT), 2.4e-7 off the limits.
+    np.testing.assert_allclose(ours, theirs, atol=3e-4)
+    np.testing.assert_allclose(ours[~on_limit], theirs[~on_limit], atol=2e-6)
+    with pytest.raises(ValueError, match="solver"):
+        InvertedPendulum(solver="cg")

@@ -16,7 +16,7 @@ import optax
 from sacla_jax import lyapunov, sac
 from sacla_jax.buffer import Transition
 from sacla_jax.config import Config, RunHyperparams
-from sacla_jax.networks import Actor, LyapunovNet, TwinCritic, WorldModel
+from sacla_jax.networks import Actor, LyapunovNet, TwinCritic, WorldModel, tanh_gaussian
 from sacla_jax.world_model import gaussian_nll
 
 
@@ -104,6 +104,29 @@ def init_learner(nets: Networks, config: Config, key, obs_size: int, action_size
     return LearnerState(params, opt)
 
 
+def actor_forward(nets: Networks, actor_params, x, next_obs):
+    """The actor's (mean, log_std) on x and on x' from ONE forward pass over [x; x'], and
+    its VJP (for `actor_loss_and_grad`)."""
+    (mean, log_std), pi_vjp = jax.vjp(
+        lambda ap: nets.actor.apply(ap, jnp.concatenate([x, next_obs]), method=Actor.gaussian), actor_params
+    )
+    n = x.shape[0]
+    return (mean[:n], log_std[:n]), (mean[n:], log_std[n:]), pi_vjp
+
+
+def actor_loss_and_grad(nets: Networks, critic_params, x, pi_x, pi_vjp, alpha, key):
+    """SAC's actor loss on x and its gradient w.r.t. the actor params, carried back through
+    the forward pass `actor_forward` already did (its cotangent is zero on the x' half)."""
+
+    def loss(pi):
+        action, logp = tanh_gaussian(*pi).sample_and_log_prob(seed=key)
+        return sac.actor_loss(nets.critic.apply(critic_params, x, action), logp, alpha), logp
+
+    (value, logp), pi_grad = jax.value_and_grad(loss, has_aux=True)(pi_x)
+    (grads,) = pi_vjp(jax.tree_util.tree_map(lambda gr: jnp.concatenate([gr, jnp.zeros_like(gr)]), pi_grad))
+    return value, logp, grads
+
+
 def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
     """update(learner_state, batch, hp, key) -> (learner_state, metrics dict)."""
     target_entropy = -float(action_size)
@@ -121,12 +144,14 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
 
         def loss(nlf_params):
-            lie = lyapunov.lie_derivative(v_fn(nlf_params), x, g, draws)
-            return lyapunov.lyapunov_risk(lie, nets.nlf.apply(nlf_params, g, g)), lie
+            v = v_fn(nlf_params)
+            v_x = v(x, g)
+            lie = jax.vmap(lambda xn: v(xn, g))(draws).mean(0) - v_x  # lyapunov.lie_derivative
+            return lyapunov.lyapunov_risk(lie, v(g, g)), (lie, v_x)
 
-        (value, lie), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
+        (value, (lie, v_x)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
         params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
-        return params, opt_state, value, lie
+        return params, opt_state, value, lie, v_x
 
     def wm_step(p, opt, hp, batch):
         """2. Gaussian NLL on the replayed transitions."""
@@ -139,10 +164,10 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         params, opt_state = _apply(p.wm, grads, opt.wm, hp.wm_lr)
         return params, opt_state, value
 
-    def critic_step(p, opt, hp, batch, reward, key):
+    def critic_step(p, opt, hp, batch, reward, next_pi, key):
         """3. Twin critics on the shaped reward; only `terminated` stops bootstrapping."""
         alpha = jnp.exp(p.log_alpha)
-        next_action, next_logp = nets.actor.apply(p.actor, batch.next_obs).sample_and_log_prob(seed=key)
+        next_action, next_logp = tanh_gaussian(*next_pi).sample_and_log_prob(seed=key)
         next_q = nets.critic.apply(p.critic_target, batch.next_obs, next_action)
         target = sac.critic_target(next_q, next_logp, reward, batch.terminated, alpha, hp.gamma)
 
@@ -153,15 +178,9 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         params, opt_state = _apply(p.critic, grads, opt.critic, hp.critic_lr)
         return params, opt_state, value
 
-    def actor_step(p, opt, hp, x, critic_params, key):
+    def actor_step(p, opt, hp, x, pi_x, pi_vjp, critic_params, key):
         """4. Actor against the updated critics."""
-        alpha = jnp.exp(p.log_alpha)
-
-        def loss(actor_params):
-            action, logp = nets.actor.apply(actor_params, x).sample_and_log_prob(seed=key)
-            return sac.actor_loss(nets.critic.apply(critic_params, x, action), logp, alpha), logp
-
-        (value, logp), grads = jax.value_and_grad(loss, has_aux=True)(p.actor)
+        value, logp, grads = actor_loss_and_grad(nets, critic_params, x, pi_x, pi_vjp, jnp.exp(p.log_alpha), key)
         params, opt_state = _apply(p.actor, grads, opt.actor, hp.actor_lr)
         return params, opt_state, value, logp
 
@@ -175,10 +194,15 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         k_pi, k_noise, k_next, k_new = jax.random.split(key, 4)
         x = batch.obs
         g = equilibrium(x)
+        # One actor forward over [x; x'] with the step's (old) actor: it gives u ~ pi(x) for
+        # the Lie derivative, a' ~ pi(x') for the critic target and, by its VJP, the actor
+        # loss's gradient. Same distributions as three separate forwards, fewer and larger
+        # matmuls (a 512-row matmul costs little more than a 256-row one on the CPU).
+        pi_x, pi_next, pi_vjp = actor_forward(nets, p.actor, x, batch.next_obs)
         # On-policy Lie derivative from off-policy states: u ~ pi(x), x~' ~ f_xi(x, u).
-        u = jax.lax.stop_gradient(nets.actor.apply(p.actor, x).sample(seed=k_pi))
+        u = jax.lax.stop_gradient(tanh_gaussian(*pi_x).sample(seed=k_pi))
 
-        nlf_params, nlf_opt, nlf_loss, lie_old = nlf_step(p, opt, hp, x, g, wm_draws(p.wm, x, u, k_noise))
+        nlf_params, nlf_opt, nlf_loss, lie_old, v_old = nlf_step(p, opt, hp, x, g, wm_draws(p.wm, x, u, k_noise))
         wm_params, wm_opt, wm_loss = wm_step(p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
         v_new = v_fn(nlf_params)
@@ -186,8 +210,9 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         reward = jax.lax.stop_gradient(
             lyapunov.shaped_reward(batch.reward, lie, v_new(g, g), hp.w_r, hp.w_L, hp.w_P)
         )
-        critic_params, critic_opt, critic_loss = critic_step(p, opt, hp, batch, reward, k_next)
-        actor_params, actor_opt, actor_loss, logp = actor_step(p, opt, hp, x, critic_params, k_new)
+        pi_next = jax.lax.stop_gradient(pi_next)
+        critic_params, critic_opt, critic_loss = critic_step(p, opt, hp, batch, reward, pi_next, k_next)
+        actor_params, actor_opt, actor_loss, logp = actor_step(p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
         log_alpha, alpha_opt = alpha_step(p, opt, hp, logp)
         # 6. Target networks (Polyak).
         critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
@@ -203,7 +228,7 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
             "wm_loss": wm_loss,
             "alpha": jnp.exp(p.log_alpha),
             "entropy": -jnp.mean(logp),
-            "mean_v": jnp.mean(v_fn(p.nlf)(x, g)),
+            "mean_v": jnp.mean(v_old),
             "neg_lie_share": jnp.mean(lie_old < 0),
             "shaped_reward": jnp.mean(reward),
         }

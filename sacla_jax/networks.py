@@ -24,7 +24,10 @@ class MLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """Tanh-squashed diagonal Gaussian policy; log-std clipped as in SB3/sbx."""
+    """Tanh-squashed diagonal Gaussian policy; log-std clipped as in SB3/sbx.
+
+    `apply(params, obs)` gives the distribution; `apply(params, obs, method=Actor.gaussian)`
+    gives its (mean, log_std) alone, for the learner's one batched forward (see learner)."""
 
     hidden: Sequence[int]
     action_size: int
@@ -32,14 +35,22 @@ class Actor(nn.Module):
     log_std_max: float = 2.0
 
     @nn.compact
-    def __call__(self, obs) -> distrax.Distribution:
+    def gaussian(self, obs) -> tuple[jax.Array, jax.Array]:
         h = obs
         for width in self.hidden:
             h = nn.relu(nn.Dense(width)(h))
         mean = nn.Dense(self.action_size)(h)
         log_std = jnp.clip(nn.Dense(self.action_size)(h), self.log_std_min, self.log_std_max)
-        base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
-        return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
+        return mean, log_std
+
+    def __call__(self, obs) -> distrax.Distribution:
+        return tanh_gaussian(*self.gaussian(obs))
+
+
+def tanh_gaussian(mean, log_std) -> distrax.Distribution:
+    """tanh(N(mean, exp(log_std)^2)), with the tanh's log-det in log_prob."""
+    base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
+    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
 
 
 def deterministic_action(dist: distrax.Transformed) -> jax.Array:

@@ -51,7 +51,8 @@ def _cell(stats: dict | None) -> str:
     return f"{stats['mean']:.2f} +- {stats['std']:.2f}"
 
 
-def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str) -> str:
+def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
+                 train_command: str | None = None) -> str:
     roa = json.loads((run_dir / "roa.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
@@ -60,6 +61,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
         f"{config['seeds']} seeds)",
         "",
+        *([f"- trained and evaluated with: `{train_command}`"] if train_command else []),
         f"- command: `{command}`",
         f"- hardware: {hardware}; training wall time {summary['wall_s'] / 60:.1f} min for all "
         f"{summary['runs']} runs in one program",
@@ -121,6 +123,8 @@ def main(argv=None) -> int:
     parser.add_argument("--report-only", type=Path, default=None, metavar="RUN",
                         help="write the report for an evaluated run directory")
     parser.add_argument("--hardware", default=None, help="hardware line for the report")
+    parser.add_argument("--train-command", default=None,
+                        help="with --report-only: the command that trained and evaluated RUN (recorded)")
     args = parser.parse_args(argv)
     import jax
 
@@ -142,7 +146,7 @@ def main(argv=None) -> int:
         for step in (["evaluate", str(run_dir)], ["plot", str(run_dir)]):
             if cli(step) != 0:
                 return 1
-    print(write_report(args.env, Path(run_dir), results, command, hardware))
+    print(write_report(args.env, Path(run_dir), results, command, hardware, args.train_command))
     return 0
 
 

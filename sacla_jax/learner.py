@@ -144,10 +144,8 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
 
         def loss(nlf_params):
-            v = v_fn(nlf_params)
-            v_x = v(x, g)
-            lie = jax.vmap(lambda xn: v(xn, g))(draws).mean(0) - v_x  # lyapunov.lie_derivative
-            return lyapunov.lyapunov_risk(lie, v(g, g)), (lie, v_x)
+            lie, v_x, v_g = lyapunov.lie_terms(v_fn(nlf_params), x, g, draws)
+            return lyapunov.lyapunov_risk(lie, v_g), (lie, v_x)
 
         (value, (lie, v_x)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
         params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
@@ -205,11 +203,8 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         nlf_params, nlf_opt, nlf_loss, lie_old, v_old = nlf_step(p, opt, hp, x, g, wm_draws(p.wm, x, u, k_noise))
         wm_params, wm_opt, wm_loss = wm_step(p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
-        v_new = v_fn(nlf_params)
-        lie = lyapunov.lie_derivative(v_new, x, g, wm_draws(wm_params, x, u, k_noise))
-        reward = jax.lax.stop_gradient(
-            lyapunov.shaped_reward(batch.reward, lie, v_new(g, g), hp.w_r, hp.w_L, hp.w_P)
-        )
+        lie, _, v_g = lyapunov.lie_terms(v_fn(nlf_params), x, g, wm_draws(wm_params, x, u, k_noise))
+        reward = jax.lax.stop_gradient(lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P))
         pi_next = jax.lax.stop_gradient(pi_next)
         critic_params, critic_opt, critic_loss = critic_step(p, opt, hp, batch, reward, pi_next, k_next)
         actor_params, actor_opt, actor_loss, logp = actor_step(p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)

@@ -16,10 +16,23 @@ def sample_next_states(mean, log_std, key, num_samples: int, estimator: str):
     return mean[None] + jnp.exp(log_std)[None] * noise
 
 
+def lie_terms(v_fn, x, g, next_states):
+    """(LV(x), V(x), V(g)) from ONE evaluation of V over the rows [x; x~'_1..K; g].
+
+    LV(x) = E[V(x~') - V(x)] over the K WM draws (paper eq. 1), each of shape (B,). One
+    forward of (K+2)B rows instead of K+2 forwards of B rows: on the CPU the small NLF's
+    cost is per op, not per row."""
+    k, b, d = next_states.shape
+    rows = jnp.concatenate([x[None], next_states, g[None]]).reshape(-1, d)
+    goals = jnp.broadcast_to(g, (k + 2, b, g.shape[-1])).reshape(-1, g.shape[-1])
+    v = v_fn(rows, goals).reshape(k + 2, b)
+    v_x, v_next, v_g = v[0], v[1:-1], v[-1]
+    return v_next.mean(0) - v_x, v_x, v_g
+
+
 def lie_derivative(v_fn, x, g, next_states):
     """LV(x) = E[V(x~') - V(x)] over the K WM draws (paper eq. 1), shape (B,)."""
-    v_next = jax.vmap(lambda xn: v_fn(xn, g))(next_states)  # (K, B)
-    return v_next.mean(0) - v_fn(x, g)
+    return lie_terms(v_fn, x, g, next_states)[0]
 
 
 def lyapunov_loss(lie, v_goal):

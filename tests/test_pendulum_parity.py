@@ -96,8 +96,10 @@ def test_reset_distribution(pendulum):
 def test_nested_vmap_matches_single(pendulum):
     keys = jax.random.split(jax.random.PRNGKey(1), 6).reshape(2, 3, 2)
     actions = jnp.linspace(-1, 1, 6).reshape(2, 3, 1)
-    nested = jax.vmap(jax.vmap(lambda k, a: pendulum.step(pendulum.reset(k), a)))(keys, actions)
-    single = pendulum.step(pendulum.reset(keys[1, 2]), actions[1, 2])
+    one = lambda k, a: pendulum.step(pendulum.reset(k), a)
+    # jitted: the loop-free physics step is thousands of small ops, slow to dispatch eagerly.
+    nested = jax.jit(jax.vmap(jax.vmap(one)))(keys, actions)
+    single = jax.jit(one)(keys[1, 2], actions[1, 2])
     assert nested.obs.shape == (2, 3, 4)
     np.testing.assert_allclose(nested.obs[1, 2], single.obs, atol=1e-6)
 

@@ -54,17 +54,21 @@ def _cell(stats: dict | None) -> str:
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
                  train_command: str | None = None) -> str:
     roa = json.loads((run_dir / "roa.json").read_text())
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
     config = json.loads((run_dir / "config.json").read_text())
-    full_length = config["total_steps"] == grid_config(env, None).total_steps
+    full_length = roa["step"] == grid_config(env, None).total_steps
+    runs = len(config["methods"]) * config["seeds"]
+    timing = (f"training wall time {summary['wall_s'] / 60:.1f} min for all {summary['runs']} runs in one program"
+              if summary else f"training stopped at its time limit at step {roa['step']:,} of "
+              f"{config['total_steps']:,} (no summary.json), all {runs} runs in one program")
     lines = [
         f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
         f"{config['seeds']} seeds)",
         "",
         *([f"- trained and evaluated with: `{train_command}`"] if train_command else []),
         f"- command: `{command}`",
-        f"- hardware: {hardware}; training wall time {summary['wall_s'] / 60:.1f} min for all "
-        f"{summary['runs']} runs in one program",
+        f"- hardware: {hardware}; {timing}",
         f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
         "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
         "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",

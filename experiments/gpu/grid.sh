@@ -1,0 +1,25 @@
+#!/bin/bash
+# The paper grid on one GPU through the device tool, from the repo root:
+#   run(command="bash experiments/gpu/grid.sh", carry=[".whl"])
+# Trains 4 methods x 5 seeds in one program, evaluates, and returns the small files of the
+# run directory (not the checkpoints); `sacla-jax plot` and `python -m experiments.paper
+# --report-only` then run on the CPU. Training gets TRAIN_S seconds: at the limit it is sent
+# SIGINT, finishes the chunk in flight, checkpoints, and the evaluation uses that
+# checkpoint (the report then states the step reached). What time is left after the
+# evaluation goes to the pendulum bench rows for 1 and 320 runs.
+# ENV, STEPS, PRECISION, SETS, TRAIN_S and EVAL_S override.
+source experiments/gpu/setup.sh
+ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
+R=/tmp/grid-$ENV
+{
+  set -x
+  timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --env "$ENV" \
+    --methods sac,sacla:0.5,sacla:1,polyc:0.5 --seeds 5 --steps "$STEPS" --out "$R" \
+    --set checkpoint_every=50000 --set matmul_precision="$PRECISION" $SETS
+  timeout "${EVAL_S:-100}" python3 -m sacla_jax evaluate "$R"
+} > "$OUT/run.log" 2>&1
+for f in config.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+LEFT=$((585 - SECONDS))
+if [ "$LEFT" -gt 90 ]; then
+  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --env-batches 1,4096 --runs 1,320 --chunks 3 > "$OUT/bench.log" 2>&1
+fi

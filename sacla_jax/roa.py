@@ -249,9 +249,17 @@ def make_roa_evaluator(
     if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
         raise ConfigError(f"samples: need an integer >= 1, got {num_samples!r}")
     points = jnp.asarray(points, jnp.float32)
+    # The simulator's start states (env.reset_to(point)) do not depend on a run's params:
+    # computed once here, not once per run inside the vmap (for Fetch each is 200 substeps
+    # of settling, the bulk of the true estimator's cost).
+    starts = jax.jit(jax.vmap(env.reset_to))(points) if "true" in estimators else None
 
     def evaluate(params, key):
-        policy, v_fn, goal_fn, wm, true_transition = bind(env, nets, params)
+        policy, v_fn, goal_fn, wm, _ = bind(env, nets, params)
+
+        def true_transition(x):
+            return starts.obs, jax.vmap(env.step)(starts, policy(starts.obs)).obs
+
         return roa_core(
             points,
             key,

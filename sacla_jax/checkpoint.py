@@ -62,8 +62,12 @@ def restore_state(directory: Path, like, step: int | None = None):
         if step is None or step not in mngr.all_steps():
             raise CheckpointError(f"no checkpoint {'' if step is None else step} in {directory}")
         target = _flat(like)
+        # Restored onto one local device whatever the saving topology was (a run trained
+        # on 2 CPU devices or 8 GPUs reloads on 1); the caller re-shards for its own mesh.
+        one_device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         stored_like = {
-            k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in target.items() if np.size(v) > 0
+            k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=one_device)
+            for k, v in target.items() if np.size(v) > 0
         }
         _check_metadata(mngr, step, stored_like, directory)
         try:

@@ -107,3 +107,22 @@ def test_sharded_over_4_devices_equals_one_device(tmp_path):
     for key in results[1].files:
         if key != "devices":
             np.testing.assert_allclose(results[1][key], results[4][key], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_checkpoint_from_two_devices_reloads_on_one(tmp_path):
+    """Train sharded over 2 host devices, then evaluate and resume in a process with 1 (as
+    a run trained on a GPU box is evaluated on a laptop). Orbax restores arrays with their
+    saved topology unless told otherwise: this failed with 'Topology mismatch'."""
+    out = tmp_path / "run"
+    two = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    one = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    proc = _cli(out, env=two)
+    assert proc.wait(timeout=600) == 0, proc.stdout.read()
+    evaluate = subprocess.run(
+        [sys.executable, "-m", "sacla_jax", "evaluate", str(out), "--points", "11", "--estimators", "wm_mean"],
+        cwd=REPO, env=one, capture_output=True, text=True, timeout=600,
+    )
+    assert evaluate.returncode == 0, evaluate.stdout + evaluate.stderr
+    roa = json.loads((out / "roa.json").read_text())
+    assert roa["step"] == 600 and set(roa["methods"]) == {"sac", "sacla:0.5"}

@@ -6,7 +6,7 @@
 # --report-only` then run on the CPU. Training gets TRAIN_S seconds: at the limit it is sent
 # SIGINT, finishes the chunk in flight, checkpoints, and the evaluation uses that
 # checkpoint (the report then states the step reached). What time is left after the
-# evaluation goes to the pendulum bench rows for 1 and 320 runs.
+# evaluation goes to the pendulum bench rows for 320 and 1 runs.
 # ENV, STEPS, PRECISION, SETS, TRAIN_S and EVAL_S override.
 source experiments/gpu/setup.sh
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
@@ -20,6 +20,6 @@ R=/tmp/grid-$ENV
 } > "$OUT/run.log" 2>&1
 for f in config.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 LEFT=$((585 - SECONDS))
-if [ "$LEFT" -gt 90 ]; then
-  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --env-batches 1,4096 --runs 1,320 --chunks 3 > "$OUT/bench.log" 2>&1
+if [ "$LEFT" -gt 80 ]; then
+  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --skip-env --runs 320,1 --chunks 3 > "$OUT/bench.log" 2>&1
 fi

@@ -23,6 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 COLUMN_WIDTH = 3.4  # inches
 DPI = 200
@@ -174,6 +175,8 @@ def roa_curves(rows: list[dict], key: str, path: Path, ylabel: str | None = None
             (line,) = ax.plot(steps, mean, label=method_label(method), marker="o", ms=2)
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
         ax.set_xlabel("training steps")
+        # "175k", not "175000": long tick labels run into each other at column width
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1000:g}k" if v else "0"))
         if ylabel is None and key.startswith("sublevel_"):
             ylabel = f"certified sublevel set, % of box ({key.removeprefix('sublevel_')})"
         ax.set_ylabel(ylabel or f"% negative LV ({key.removeprefix('roa_')})")

@@ -18,8 +18,10 @@ R=/tmp/grid-$ENV
     --set checkpoint_every=50000 --set matmul_precision="$PRECISION" $SETS
   timeout "${EVAL_S:-100}" python3 -m sacla_jax evaluate "$R"
 } > "$OUT/run.log" 2>&1
-for f in config.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 LEFT=$((585 - SECONDS))
 if [ "$LEFT" -gt 80 ]; then
-  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --skip-env --runs 320,1 --chunks 3 > "$OUT/bench.log" 2>&1
+  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --skip-env --runs 320,1 --chunks 3 >> "$OUT/run.log" 2>&1
 fi
+# The device tool returns at most 8 files: the GPU line goes into run.log.
+cat "$OUT/gpu.txt" >> "$OUT/run.log" && rm "$OUT/gpu.txt"

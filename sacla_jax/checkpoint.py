@@ -4,7 +4,10 @@ The state pytree is stored as a flat {key path: array} dict, so it reads back in
 exact structure built by `make_train(config).init`, and a checkpoint of another env or
 other network sizes fails with a message that names the first mismatching entry.
 Zero-size leaves (MJX keeps some) are not stored; orbax refuses them, and their shape is
-all there is to restore. Orbax writes each step to a temporary folder and renames it
+all there is to restore. With `num_runs`, leaves under `.runs` (leading runs axis) are
+stored without the padding that the device mesh added, and padded again on restore for
+the mesh in use: 5 runs trained on 2 devices (padded to 6) reload on 1 device or 4.
+Orbax writes each step to a temporary folder and renames it
 when complete, so a killed process never leaves a half-written checkpoint behind.
 """
 
@@ -36,9 +39,20 @@ def _manager(directory: Path, max_to_keep: int | None = 3) -> ocp.CheckpointMana
     )
 
 
-def save_state(directory: Path, step: int, state, max_to_keep: int | None = 3) -> None:
-    """Save `state` as checkpoint `step` under `directory` (blocking until complete)."""
-    stored = {k: v for k, v in _flat(state).items() if np.size(v) > 0}
+RUNS_PREFIX = ".runs"  # TrainState.runs: every leaf below it has a leading runs axis
+
+
+def _is_runs_leaf(key: str, num_runs: int | None) -> bool:
+    return num_runs is not None and key.startswith(RUNS_PREFIX)
+
+
+def save_state(directory: Path, step: int, state, max_to_keep: int | None = 3, num_runs: int | None = None) -> None:
+    """Save `state` as checkpoint `step` under `directory` (blocking until complete).
+    With `num_runs`, the runs axis is stored without the mesh's padding."""
+    stored = {
+        k: (v[:num_runs] if _is_runs_leaf(k, num_runs) and v.shape[0] != num_runs else v)
+        for k, v in _flat(state).items() if np.size(v) > 0
+    }
     with _manager(Path(directory), max_to_keep) as mngr:
         mngr.save(step, args=ocp.args.StandardSave(stored), force=True)
         mngr.wait_until_finished()
@@ -52,8 +66,11 @@ def latest_step(directory: Path) -> int | None:
         return mngr.latest_step()
 
 
-def restore_state(directory: Path, like, step: int | None = None):
-    """Restore a checkpoint into the structure of `like` (a state or its eval_shape)."""
+def restore_state(directory: Path, like, step: int | None = None, num_runs: int | None = None):
+    """Restore a checkpoint into the structure of `like` (a state or its eval_shape).
+    With `num_runs`, the runs axis is read as stored (padded or not: checkpoints written
+    before padding was stripped keep it), cut to `num_runs` and padded like `like` by
+    repeating the last run, which is exactly what a padding run computes."""
     directory = Path(directory)
     if not directory.is_dir():
         raise CheckpointError(f"no checkpoint folder at {directory}")
@@ -69,6 +86,7 @@ def restore_state(directory: Path, like, step: int | None = None):
             k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=one_device)
             for k, v in target.items() if np.size(v) > 0
         }
+        stored_like = _stored_runs_shapes(mngr, step, stored_like, num_runs, directory)
         _check_metadata(mngr, step, stored_like, directory)
         try:
             restored = mngr.restore(step, args=ocp.args.StandardRestore(stored_like))
@@ -77,9 +95,34 @@ def restore_state(directory: Path, like, step: int | None = None):
     # Host copies (numpy): independent of how orbax placed its arrays. Eager indexing of
     # orbax-restored jax arrays aborted inside XLA's CPU gather in the full test suite.
     leaves = [
-        np.array(restored[k]) if k in restored else np.zeros(v.shape, v.dtype) for k, v in target.items()
+        _fit_runs(np.array(restored[k]), v.shape[0], num_runs) if _is_runs_leaf(k, num_runs) and k in restored
+        else np.array(restored[k]) if k in restored else np.zeros(v.shape, v.dtype)
+        for k, v in target.items()
     ]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), step
+
+
+def _stored_runs_shapes(mngr, step, expected: dict, num_runs: int | None, directory: Path) -> dict:
+    """`expected` with each runs leaf's leading size as stored, when that holds all runs."""
+    if num_runs is None:
+        return expected
+    try:
+        meta = dict(mngr.item_metadata(step) or {})
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
+    out = dict(expected)
+    for key, want in expected.items():
+        have = tuple(getattr(meta.get(key), "shape", ()) or ())
+        if _is_runs_leaf(key, num_runs) and have and have[0] >= num_runs and have[1:] == tuple(want.shape[1:]):
+            out[key] = jax.ShapeDtypeStruct(have, want.dtype, sharding=want.sharding)
+    return out
+
+
+def _fit_runs(array: np.ndarray, num_padded: int, num_runs: int) -> np.ndarray:
+    """The first `num_runs` runs, padded to `num_padded` by repeating the last one."""
+    real = array[:num_runs]
+    extra = num_padded - num_runs
+    return real if extra == 0 else np.concatenate([real, np.repeat(real[-1:], extra, axis=0)])
 
 
 def _check_metadata(mngr, step, expected: dict, directory: Path) -> None:

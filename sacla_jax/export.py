@@ -27,7 +27,7 @@ def load_run_state(run_dir: Path, step: int | None = None):
     config = Config.from_dict(json.loads(config_path.read_text()))
     trainer = make_train(config)
     like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
-    state, step = restore_state(run_dir / "checkpoints", like, step)
+    state, step = restore_state(run_dir / "checkpoints", like, step, num_runs=config.num_runs)
     return config, trainer, state, step
 
 
@@ -36,7 +36,10 @@ def export_run(run_dir: Path, out: Path | None = None, step: int | None = None) 
     config, _, state, step = load_run_state(run_dir, step)
     out = Path(out) if out is not None else Path(run_dir) / "export"
     params = state.runs.learner.params
-    tree = {"actor": params.actor, "nlf": params.nlf, "wm": params.wm}
+    # the mesh's padding runs are not runs: export exactly config.num_runs of them
+    tree = jax.tree_util.tree_map(
+        lambda x: x[: config.num_runs], {"actor": params.actor, "nlf": params.nlf, "wm": params.wm}
+    )
     if out.exists():
         raise FileExistsError(f"{out} exists; remove it or choose another --out")
     tmp = out.with_name(out.name + ".partial")

@@ -203,7 +203,7 @@ def train(
     state = trainer.init(run_keys(config))
     step = 0
     if resume and latest_step(out / "checkpoints") is not None:
-        restored, step = restore_state(out / "checkpoints", state)
+        restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs)
         # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
         state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
         _truncate_metrics(out / "metrics.jsonl", step)
@@ -265,7 +265,7 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
             board.write(step, rows)
             bar.update(step, rows, len(runs))
             if step % config.checkpoint_every < n or step == config.total_steps or stop.set:
-                save_state(out / "checkpoints", step, state)
+                save_state(out / "checkpoints", step, state, num_runs=config.num_runs)
             if stop.set:
                 break
     finally:

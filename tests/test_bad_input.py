@@ -82,3 +82,33 @@ def test_help_shows_examples(capsys):
         with pytest.raises(SystemExit):
             main(argv)
         assert "examples:" in capsys.readouterr().out
+
+
+def test_padded_runs_reload_on_another_mesh(tmp_path):
+    """5 runs padded to 6 for 2 devices are stored as 5 and reload padded to 8 (4 devices)
+    or unpadded (1 device); a pre-fix checkpoint stored with its padding reads back too."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sacla_jax.checkpoint import restore_state, save_state
+    from sacla_jax.sharding import pad_runs
+    from sacla_jax.trainer import TrainState
+
+    real = {"w": jnp.arange(5 * 3, dtype=jnp.float32).reshape(5, 3), "k": jnp.arange(5)}
+    trained_on_2 = TrainState(pad_runs(real, 6), jnp.asarray(7))
+    save_state(tmp_path / "new", 1, trained_on_2, num_runs=5)
+    save_state(tmp_path / "old", 1, trained_on_2)  # as written before padding was stripped
+    for folder in ("new", "old"):
+        for padded in (5, 8):
+            like = TrainState(pad_runs(jax.tree_util.tree_map(jnp.zeros_like, real), padded), jnp.asarray(0))
+            state, _ = restore_state(tmp_path / folder, like, num_runs=5)
+            want = pad_runs(real, padded)
+            assert state.runs["w"].shape == (padded, 3)
+            np.testing.assert_array_equal(state.runs["w"], want["w"])
+            np.testing.assert_array_equal(state.runs["k"], want["k"])
+            assert int(state.step) == 7
+    # stored without padding: exactly 5 runs on disk; without num_runs the count must match
+    restore_state(tmp_path / "new", TrainState(real, jnp.asarray(0)))
+    with pytest.raises(Exception, match="shape"):
+        restore_state(tmp_path / "old", TrainState(real, jnp.asarray(0)))

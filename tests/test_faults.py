@@ -111,18 +111,38 @@ def test_sharded_over_4_devices_equals_one_device(tmp_path):
 
 @pytest.mark.slow
 def test_checkpoint_from_two_devices_reloads_on_one(tmp_path):
-    """Train sharded over 2 host devices, then evaluate and resume in a process with 1 (as
-    a run trained on a GPU box is evaluated on a laptop). Orbax restores arrays with their
-    saved topology unless told otherwise: this failed with 'Topology mismatch'."""
-    out = tmp_path / "run"
+    """Train 3 runs sharded over 2 host devices (padded to 4), stop it, then evaluate and
+    resume in a process with 1 device, as a run trained on a GPU box is evaluated on a
+    laptop. Failed before with orbax's 'Topology mismatch', and then with a runs-axis
+    shape mismatch (4 stored, 3 expected); the resumed run must match one trained on 1."""
+    methods = ("--methods", "sac,sacla:0.5,sacla:1")
     two = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     one = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    proc = _cli(out, env=two)
-    assert proc.wait(timeout=600) == 0, proc.stdout.read()
+    reference = _cli(tmp_path / "ref", *methods, env=one)
+    assert reference.wait(timeout=600) == 0, reference.stdout.read()
+
+    out = tmp_path / "run"
+    proc = _cli(out, *methods, env=two)
+    _wait_for_checkpoint(out, proc)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and "on 2 cpu device(s)" in output, output
     evaluate = subprocess.run(
         [sys.executable, "-m", "sacla_jax", "evaluate", str(out), "--points", "11", "--estimators", "wm_mean"],
         cwd=REPO, env=one, capture_output=True, text=True, timeout=600,
     )
     assert evaluate.returncode == 0, evaluate.stdout + evaluate.stderr
     roa = json.loads((out / "roa.json").read_text())
-    assert roa["step"] == 600 and set(roa["methods"]) == {"sac", "sacla:0.5"}
+    assert set(roa["methods"]) == {"sac", "sacla:0.5", "sacla:1"} and len(roa["runs"]) == 3
+
+    resumed = subprocess.run(
+        [sys.executable, "-m", "sacla_jax", "train", "--resume", str(out), "--no-progress"],
+        cwd=REPO, env=one, capture_output=True, text=True, timeout=600,
+    )
+    assert resumed.returncode == 0 and "on 1 cpu device(s)" in resumed.stdout, resumed.stdout + resumed.stderr
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    ref_rows = [json.loads(line) for line in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["run"]) for r in rows] == [(r["step"], r["run"]) for r in ref_rows]
+    for got, want in zip(rows, ref_rows, strict=True):
+        for key in ("critic_loss", "actor_loss", "nlf_loss", "wm_loss", "alpha", "episode_return"):
+            np.testing.assert_allclose(got[key], want[key], rtol=1e-3, atol=1e-4, err_msg=f"{key} {got['step']}")

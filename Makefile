@@ -9,6 +9,8 @@ STEPS ?=
 SEEDS ?=
 METHODS ?=
 OUT ?=
+# evaluate/figures default to the run directory that `make paper ENV=...` writes
+RUN ?= runs/paper-$(ENV)
 TRAIN_ARGS := $(if $(STEPS),--steps $(STEPS)) $(if $(SEEDS),--seeds $(SEEDS)) \
               $(if $(METHODS),--methods $(METHODS)) $(if $(OUT),--out $(OUT))
 

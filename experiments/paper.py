@@ -81,6 +81,18 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         stats = roa["methods"].get(method, {})
         cells = " | ".join(_cell(stats.get(k)) for k in ESTIMATORS)
         lines.append(f"| {method} | {cells} | {paper[0]:.2f} +- {paper[1]:.2f} |")
+    if "goalbox" in roa["point_sets"]:
+        lines += [
+            "",
+            f"Goal box (+-{roa['point_sets']['goalbox']['box']} m around the goal, "
+            f"{roa['point_sets']['goalbox']['n']} points; the paper reports the main box only):",
+            "",
+            "| method | WM samples | WM mean | true | sublevel (true) |",
+            "| --- | ---: | ---: | ---: | ---: |",
+        ]
+        for method in PAPER[env]:
+            stats = roa["methods"].get(method, {})
+            lines.append(f"| {method} | " + " | ".join(_cell(stats.get(f"{k}_goalbox")) for k in ESTIMATORS) + " |")
     ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
     order_ours = sorted(ours, key=ours.get, reverse=True)
     order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)

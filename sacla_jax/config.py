@@ -311,6 +311,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fetch_reach": {
         "env": "fetch_reach",
         "total_steps": 320_000,
+        # In training, no true estimator by default: one Fetch step per run per point (2 x
+        # 4,913 points) is about 2 minutes per evaluation on a 2-core CPU. On a GPU, add it
+        # with --set 'eval_estimators=["wm_sample","wm_mean","true"]'.
         "eval_estimators": ("wm_sample", "wm_mean"),
     },
 }

@@ -218,3 +218,31 @@ def test_nested_vmap(env, fns):
     # the batched result equals the single-env one
     one = fns["step"](fns["reset"](keys[1, 2]), a[1, 2])
     np.testing.assert_allclose(np.asarray(s.obs[1, 2]), np.asarray(one.obs), atol=1e-5)
+
+
+BIG_BATCH_SCRIPT = """
+import jax, jax.numpy as jnp
+from envs import fetch_reach as fr
+env = fr.FetchReach()
+states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4096))
+nxt = jax.jit(jax.vmap(env.step))(states, jnp.zeros((4096, env.action_size)))
+print("finite", bool(jnp.isfinite(nxt.obs).all()))
+"""
+
+
+def test_large_batch_step_does_not_deadlock():
+    """4096 Fetch steps in one call (as the ROA true estimator does for 8 runs x 512 points).
+    Two independent batched Cholesky calls per substep deadlocked jaxlib's CPU thread pool
+    on this 2-core machine from about 1,800 states: it hung with every thread idle. A
+    subprocess with a timeout, so a regression fails instead of hanging the suite."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    try:
+        done = subprocess.run([sys.executable, "-c", BIG_BATCH_SCRIPT], cwd=Path(__file__).resolve().parents[1],
+                              capture_output=True, text=True, timeout=240)
+    except subprocess.TimeoutExpired:
+        pytest.fail("4096 Fetch steps did not finish in 240 s (the LAPACK thread-pool deadlock?)")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "finite True" in done.stdout

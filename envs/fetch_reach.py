@@ -39,7 +39,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
 
-from envs.newton import newton
+from envs.newton import newton, spd_solve
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
@@ -385,17 +385,11 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
             d = fix(mx, d)
         M = d._impl.M
         qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_applied
-        # M and M + h*damping factored in ONE batched call, not two: jaxlib's CPU Cholesky
-        # splits a large batch over XLA's thread pool and blocks until it is done, and two
-        # independent calls that XLA runs at once deadlock a 2-thread pool (all threads in
-        # futex wait; from about 1,800 states, e.g. the ROA true estimator's 8 runs x 512
-        # points). After this, every factorization and solve of the substep depends on the
-        # one before it, so no two LAPACK calls can run concurrently.
-        chol, lower = jax.scipy.linalg.cho_factor(jnp.stack([M, M + damp]))
-        qacc_smooth = jax.scipy.linalg.cho_solve((chol[0], lower), qfrc_smooth)
+        # spd_solve, not jax.scipy's LAPACK Cholesky: see envs/newton.py (a CPU deadlock).
+        qacc_smooth = spd_solve(M, qfrc_smooth)
         qacc, qfrc_c = newton(M, qfrc_smooth, qacc_smooth, d._impl.efc_J, d._impl.efc_D,
                                d._impl.efc_aref, d._impl.ne, w, iterations, ls_steps)
-        qacc_e = jax.scipy.linalg.cho_solve((chol[1], lower), qfrc_smooth + qfrc_c)
+        qacc_e = spd_solve(M + damp, qfrc_smooth + qfrc_c)
         v = v + h * qacc_e
         return q + h * v, v, qacc
 

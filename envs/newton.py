@@ -5,10 +5,36 @@ MJX's solver is a `while_loop` over a ~40-field context whose line search is a s
 pendulum runs the solver 8 times per env step (2 substeps x 4 RK4 stages), so the syncs,
 not the arithmetic, set the env step's time. Here the iteration counts are fixed and the
 loops are Python loops, unrolled at trace time: one straight-line program.
+
+The linear solves (`spd_solve`) are ours too, unrolled for the models' few dofs, not
+jax.scipy's LAPACK calls. On the CPU, jaxlib's batched Cholesky hands a large batch to
+XLA's thread pool and blocks its own thread until done; two such calls that XLA runs at
+once (the pendulum's next RK4 stage factors its mass matrix while this one solves) take
+both threads of a 2-core pool and deadlock, every thread idle. That hung the ROA true
+estimator from about 1,800 Fetch states and about 100k pendulum states.
 """
 
-import jax
 import jax.numpy as jnp
+
+
+def spd_solve(a, b):
+    """x with a x = b for a small symmetric positive definite `a` [n, n] (n static), by an
+    unrolled Cholesky factorisation and two triangular solves: elementwise ops only."""
+    n = a.shape[-1]
+    cols = []  # columns of the lower factor L
+    for j in range(n):
+        s = a[:, j]
+        for k in range(j):
+            s = s - cols[k] * cols[k][j]
+        cols.append(jnp.where(jnp.arange(n) >= j, s / jnp.sqrt(s[j]), 0.0))
+    L = jnp.stack(cols, axis=1)
+    y = []  # L y = b
+    for i in range(n):
+        y.append((b[i] - sum(L[i, k] * y[k] for k in range(i))) / L[i, i])
+    x = [None] * n  # L' x = y
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k, i] * x[k] for k in range(i + 1, n))) / L[i, i]
+    return jnp.stack(x)
 
 
 def newton(M, qfrc_smooth, qacc_smooth, J, D, aref, ne, qacc_warm, iterations, ls_steps):
@@ -39,7 +65,7 @@ def newton(M, qfrc_smooth, qacc_smooth, J, D, aref, ne, qacc_warm, iterations, l
         ma = M @ qacc
         grad = ma - qfrc_smooth + J.T @ (D * jar * act)
         h = M + J.T @ ((D * act)[:, None] * J)
-        p = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), grad)
+        p = -spd_solve(h, grad)
         jv, g1, g2 = J @ p, p @ (ma - qfrc_smooth), p @ (M @ p)
         c0 = 0.5 * (ma - qfrc_smooth) @ (qacc - qacc_smooth)
 

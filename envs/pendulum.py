@@ -17,8 +17,9 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import forward as mjx_forward
+from mujoco.mjx._src import support as mjx_support
 
-from envs.newton import newton
+from envs.newton import newton, spd_solve
 
 XML_PATH = Path(__file__).parent / "assets" / "pendulum" / "inverted_pendulum.xml"
 
@@ -119,7 +120,12 @@ class InvertedPendulum(Env):
         d = mjx_forward.fwd_position(m, d)
         d = mjx_forward.fwd_velocity(m, d)
         d = mjx_forward.fwd_actuation(m, d)
-        d = mjx_forward.fwd_acceleration(m, d)
+        # MJX's fwd_acceleration, with spd_solve for M's LAPACK Cholesky (see envs/newton.py:
+        # two of those at once deadlock the CPU thread pool). Nothing reads the factor that
+        # fwd_position still computes, so XLA drops it: the step has no LAPACK call left.
+        qfrc_smooth = (d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
+                       + mjx_support.xfrc_accumulate(m, d))
+        d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=spd_solve(d._impl.M, qfrc_smooth))
         impl = d._impl
         qacc, qfrc_constraint = newton(impl.M, d.qfrc_smooth, d.qacc_smooth, impl.efc_J, impl.efc_D,
                                        impl.efc_aref, impl.ne, d.qacc_warmstart, opt.iterations,
@@ -143,6 +149,9 @@ class InvertedPendulum(Env):
             d = self._forward(d)
             qvel, qacc, act_dot = qvel + b[i + 1] * kqvel, qacc + b[i + 1] * d.qacc, act_dot + b[i + 1] * d.act_dot
         d = d.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
+        # This env never reads MJX's factor of M (spd_solve replaces it); left in the state,
+        # it would keep one LAPACK Cholesky per step alive (see envs/newton.py).
+        d = d.tree_replace({"_impl.qLD": jnp.zeros_like(d._impl.qLD)})
         return mjx_forward._advance(self.mjx_model, d, act_dot, qacc, qvel)
 
     @staticmethod

@@ -141,3 +141,26 @@ def test_unrolled_solver_matches_mjx_step(pendulum):
     np.testing.assert_allclose(ours[~on_limit], theirs[~on_limit], atol=2e-6)
     with pytest.raises(ValueError, match="solver"):
         InvertedPendulum(solver="cg")
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 10])
+def test_spd_solve_matches_numpy(n):
+    """The envs' unrolled SPD solve against numpy's LU solve, batched as the envs use it."""
+    from envs.newton import spd_solve
+
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(64, n, n))
+    a = x @ np.swapaxes(x, -1, -2) + 0.1 * np.eye(n)  # SPD, condition numbers up to ~1e3
+    b = rng.normal(size=(64, n))
+    got = np.asarray(jax.jit(jax.vmap(spd_solve))(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
+    want = np.linalg.solve(a, b[..., None])[..., 0]
+    scale = np.abs(want).max(axis=-1, keepdims=True)
+    np.testing.assert_array_less(np.abs(got - want) / scale, 1e-3)
+
+
+def test_step_calls_no_lapack(pendulum):
+    """No LAPACK custom call in the compiled step: two at once deadlocked the 2-core CPU
+    (jaxlib blocks a thread-pool thread per batched Cholesky), see envs/newton.py."""
+    states = jax.vmap(pendulum.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
+    hlo = jax.jit(jax.vmap(pendulum.step)).lower(states, jnp.zeros((4, 1))).compile().as_text()
+    assert 'custom_call_target="lapack' not in hlo

@@ -230,6 +230,16 @@ print("finite", bool(jnp.isfinite(nxt.obs).all()))
 """
 
 
+def test_step_calls_no_lapack(env, fns):
+    """No LAPACK custom call in the compiled step (see envs/newton.py: two at once
+    deadlocked the 2-core CPU). The fast guard, on the step the parity tests compiled;
+    the slow test below runs the big batch."""
+    state = fns["reset"](jax.random.PRNGKey(0))
+    hlo = fns["step"].lower(state, jnp.zeros(env.action_size)).compile().as_text()
+    assert 'custom_call_target="lapack' not in hlo
+
+
+@pytest.mark.slow  # about 50 s: compiles and steps 4,096 states in a subprocess
 def test_large_batch_step_does_not_deadlock():
     """4096 Fetch steps in one call (as the ROA true estimator does for 8 runs x 512 points).
     Two independent batched Cholesky calls per substep deadlocked jaxlib's CPU thread pool

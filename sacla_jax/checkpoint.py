@@ -86,8 +86,9 @@ def restore_state(directory: Path, like, step: int | None = None, num_runs: int 
             k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=one_device)
             for k, v in target.items() if np.size(v) > 0
         }
-        stored_like = _stored_runs_shapes(mngr, step, stored_like, num_runs, directory)
-        _check_metadata(mngr, step, stored_like, directory)
+        meta = _read_metadata(mngr, step, directory)
+        stored_like = _stored_runs_shapes(meta, stored_like, num_runs)
+        _check_metadata(meta, stored_like, directory / str(step))
         try:
             restored = mngr.restore(step, args=ocp.args.StandardRestore(stored_like))
         except Exception as err:  # orbax raises many types; name the file instead
@@ -102,14 +103,20 @@ def restore_state(directory: Path, like, step: int | None = None, num_runs: int 
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), step
 
 
-def _stored_runs_shapes(mngr, step, expected: dict, num_runs: int | None, directory: Path) -> dict:
+def _read_metadata(mngr, step, directory: Path) -> dict:
+    try:
+        meta = mngr.item_metadata(step)
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
+    if meta is None:
+        raise CheckpointError(f"checkpoint {directory / str(step)} has no metadata (corrupt?)")
+    return dict(meta)
+
+
+def _stored_runs_shapes(meta: dict, expected: dict, num_runs: int | None) -> dict:
     """`expected` with each runs leaf's leading size as stored, when that holds all runs."""
     if num_runs is None:
         return expected
-    try:
-        meta = dict(mngr.item_metadata(step) or {})
-    except Exception as err:
-        raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
     out = dict(expected)
     for key, want in expected.items():
         have = tuple(getattr(meta.get(key), "shape", ()) or ())
@@ -125,27 +132,20 @@ def _fit_runs(array: np.ndarray, num_padded: int, num_runs: int) -> np.ndarray:
     return real if extra == 0 else np.concatenate([real, np.repeat(real[-1:], extra, axis=0)])
 
 
-def _check_metadata(mngr, step, expected: dict, directory: Path) -> None:
-    try:
-        meta = mngr.item_metadata(step)
-    except Exception as err:
-        raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
-    if meta is None:
-        raise CheckpointError(f"checkpoint {directory / str(step)} has no metadata (corrupt?)")
-    meta = dict(meta)
+def _check_metadata(meta: dict, expected: dict, where: Path) -> None:
     missing = sorted(set(expected) - set(meta))
     extra = sorted(set(meta) - set(expected))
     if missing or extra:
         name = (missing or extra)[0]
         raise CheckpointError(
-            f"checkpoint {directory / str(step)} does not match this configuration: entry {name} is "
+            f"checkpoint {where} does not match this configuration: entry {name} is "
             f"{'missing' if missing else 'unexpected'} (another env or network layout?)"
         )
     for key, want in expected.items():
         have = tuple(getattr(meta[key], "shape", ()))
         if have != tuple(want.shape):
             raise CheckpointError(
-                f"checkpoint {directory / str(step)} does not match this configuration: {key} has "
+                f"checkpoint {where} does not match this configuration: {key} has "
                 f"shape {have}, expected {tuple(want.shape)} (other sizes, runs or buffer?)"
             )
 

@@ -7,15 +7,17 @@
 # SIGINT, finishes the chunk in flight, checkpoints, and the evaluation uses that
 # checkpoint (the report then states the step reached). What time is left after the
 # evaluation goes to the pendulum bench rows for 320 and 1 runs.
-# ENV, STEPS, PRECISION, SETS, TRAIN_S and EVAL_S override.
+# ENV, STEPS, PRECISION, SETS, TRAIN_S, EVAL_S and METHODS override. A run's key depends
+# only on its seed, so the grid can be split by METHODS over several calls (each within the
+# 10-minute limit) and joined afterwards with `sacla-jax merge`: the runs are the same.
 source experiments/gpu/setup.sh
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
 R=/tmp/grid-$ENV
 {
   set -x
   timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --env "$ENV" \
-    --methods sac,sacla:0.5,sacla:1,polyc:0.5 --seeds 5 --steps "$STEPS" --out "$R" \
-    --set checkpoint_every=50000 --set matmul_precision="$PRECISION" $SETS
+    --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS" --out "$R" \
+    --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS
   timeout "${EVAL_S:-100}" python3 -m sacla_jax evaluate "$R"
 } > "$OUT/run.log" 2>&1
 for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done

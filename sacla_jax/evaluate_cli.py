@@ -19,6 +19,13 @@ from sacla_jax.config import ConfigError
 
 ARROW_POINTS = 8  # Fetch arrow figure: 8^3 = 512 points, as in the paper's Fig. 1
 STD_NOTE = "sample std over seeds (ddof=1); 0 when a method has one seed"
+# roa_points.npz holds three kinds of arrays, told apart by name (sacla_jax/merge.py joins
+# run directories by these rules): points{_SET}, the test points of a point set, shared by
+# every run; surface_*, the value-surface episode, one row per method (its first run, whose
+# index is in surface_run); every other array has one row per run, in runs.json order (the
+# evaluator's per-point outputs, run_method, run_seed).
+POINTS_PREFIX = "points"
+SURFACE_PREFIX = "surface_"
 
 
 def register(sub) -> None:
@@ -133,6 +140,23 @@ def summarize(rows: list[dict], keys: list[str]) -> dict:
     return out
 
 
+def summary_keys(rows: list[dict]) -> list[str]:
+    """The per-method keys of roa.json "methods": every per-run scalar of every point set
+    (roa_*, sublevel_*, level_*) in the rows' order, the sublevel values c (level_*) last.
+    evaluate_run and merge both summarize with it, so a merged roa.json equals one evaluation."""
+    from sacla_jax.roa import SCALAR_PREFIXES
+
+    names = list(dict.fromkeys(k for r in rows for k in r if k.startswith(SCALAR_PREFIXES)))
+    return [k for k in names if not k.startswith("level_")] + [k for k in names if k.startswith("level_")]
+
+
+def npz_kind(name: str) -> str:
+    """"points" (shared by every run), "surface" (a row per method) or "run" (a row per run)."""
+    if name.startswith(POINTS_PREFIX):
+        return "points"
+    return "surface" if name.startswith(SURFACE_PREFIX) else "run"
+
+
 def evaluate_run(
     run_dir: Path,
     points_per_axis=None,
@@ -172,12 +196,11 @@ def evaluate_run(
     rows = [dict(r) for r in runs]
     arrays: dict[str, np.ndarray] = {}
     point_sets = {}
-    scalar_keys = []
     for i, (suffix, (half, pts)) in enumerate({**sets, **figure_sets}.items()):
         fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
         res = jax.device_get(fn(params, jax.random.fold_in(key, i)))
         sfx = f"_{suffix}" if suffix else ""
-        arrays[f"points{sfx}"] = np.asarray(pts)
+        arrays[f"{POINTS_PREFIX}{sfx}"] = np.asarray(pts)
         for name, val in res.items():
             if name.startswith(roa.SCALAR_PREFIXES):
                 continue
@@ -190,7 +213,6 @@ def evaluate_run(
             info["goal"] = roa.fetch_goal(env).tolist()
         point_sets[suffix or "main"] = info
         for name in roa.scalar_keys(res):
-            scalar_keys.append(f"{name}{sfx}")
             for r, row in enumerate(rows):
                 row[f"{name}{sfx}"] = _finite_or_none(res[name][r])
         if "reach_error" in res:
@@ -208,15 +230,12 @@ def evaluate_run(
         keys = jax.random.split(jax.random.fold_in(key, 1000), len(idx))
         out = jax.device_get(jax.jit(jax.vmap(surf))(sub, keys))
         for name, val in out.items():
-            arrays[f"surface_{name}"] = np.asarray(val)
-        arrays["surface_run"] = idx
-        arrays["surface_method"] = np.array(list(first))
+            arrays[f"{SURFACE_PREFIX}{name}"] = np.asarray(val)
+        arrays[f"{SURFACE_PREFIX}run"] = idx
+        arrays[f"{SURFACE_PREFIX}method"] = np.array(list(first))
 
     arrays["run_method"] = np.array([r["method"] for r in runs])
     arrays["run_seed"] = np.array([r["seed"] for r in runs])
-    keep = [k for k in scalar_keys if not k.startswith("level_")] + [
-        k for k in scalar_keys if k.startswith("level_")
-    ]
     result = {
         "run_dir": str(run_dir),
         "env": config.env,
@@ -229,7 +248,7 @@ def evaluate_run(
         "(null: every point decreases)",
         "std": STD_NOTE,
         "runs": rows,
-        "methods": summarize(rows, keep),
+        "methods": summarize(rows, summary_keys(rows)),
     }
     tmp = run_dir / "roa_points.tmp.npz"
     np.savez_compressed(tmp, **arrays)

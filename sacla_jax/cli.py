@@ -1,4 +1,4 @@
-"""Command line: `sacla-jax train | export | evaluate | plot` (also `python -m sacla_jax`)."""
+"""Command line: `sacla-jax train | export | evaluate | plot | merge` (also `python -m sacla_jax`)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ EXAMPLES = """examples:
                   --steps 200000 --out runs/paper
   sacla-jax train --resume runs/paper                  # continue exactly where it stopped
   sacla-jax export runs/paper                          # -> runs/paper/export
+  sacla-jax merge runs/paper runs/half-a runs/half-b   # join runs trained as separate programs
   python -c "import sacla_jax; m = sacla_jax.load('runs/paper/export', run=0); print(m.V)"
 """
 
@@ -99,6 +100,44 @@ def cmd_train(args) -> int:
     return 0
 
 
+MERGE_HELP = """Join the small result files of run directories trained as separate programs (the
+grid split by method over several device calls, or sweeps from several machines) into one
+run directory, which `sacla-jax plot` and `python -m experiments.paper --report-only` read
+exactly as a single one. A run's PRNG key depends only on its seed, so the runs are the
+same as in one program. Every config field but `methods` must agree, no (method, seed) may
+be in two inputs, and evaluated inputs must share the evaluation settings and test points.
+Joined: config.json (methods in input order), runs.json and metrics.jsonl (run indices
+renumbered), roa.json (methods re-summarized over seeds), roa_points.npz, summary.json
+(wall times summed; only when every input has one); merged_from.json records the inputs.
+Checkpoints are NOT merged (too large): evaluate, resume or export the inputs, not OUT.
+"""
+MERGE_EXAMPLES = """examples:
+  sacla-jax merge runs/paper runs/paper-sac_sacla0.5 runs/paper-sacla1_polyc0.5
+  sacla-jax plot runs/paper
+  python -m experiments.paper --env pendulum --report-only runs/paper
+"""
+
+
+def _merge_parser(sub) -> None:
+    p = sub.add_parser(
+        "merge",
+        help="join run directories trained as separate programs (result files only, no checkpoints)",
+        description=MERGE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=MERGE_EXAMPLES,
+    )
+    p.add_argument("out", type=Path, metavar="OUT", help="merged run directory (new, or empty)")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run directories, 2 or more, in method order")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+
+
+def cmd_merge(args) -> int:
+    from sacla_jax.merge import describe, merge_dirs
+
+    print(describe(merge_dirs(args.out, args.runs, overwrite=args.overwrite)))
+    return 0
+
+
 def cmd_export(args) -> int:
     from sacla_jax.export import export_run
 
@@ -126,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument("--out", type=Path, default=None, help="export folder (default RUN/export)")
     p.add_argument("--checkpoint", type=int, default=None, help="step to export (default latest)")
+    _merge_parser(sub)
     _add_optional_commands(sub)
     args = parser.parse_args(argv)
     from sacla_jax.checkpoint import CheckpointError
@@ -143,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args) -> int:
-    return {"train": cmd_train, "export": cmd_export}[args.command](args)
+    return {"train": cmd_train, "export": cmd_export, "merge": cmd_merge}[args.command](args)
 
 
 def _add_optional_commands(sub) -> None:

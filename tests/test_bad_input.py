@@ -33,6 +33,8 @@ BAD_CLI = [
     (["train", "--set", "log_std_min=3"], "log_std_min: 3 must be below log_std_max"),
     (["train", "--resume", "/nonexistent/run"], "no config.json there"),
     (["export", "/nonexistent/run"], "no config.json"),
+    (["merge", "out", "/nonexistent/a", "/nonexistent/b"], "RUN: /nonexistent/a does not exist"),
+    (["merge", "out", "/nonexistent/a"], "at least two run directories"),
 ]
 
 
@@ -78,7 +80,8 @@ def test_corrupt_checkpoint_gives_a_clear_error(tmp_path):
 
 
 def test_help_shows_examples(capsys):
-    for argv in (["--help"], ["train", "--help"], ["export", "--help"], ["evaluate", "--help"], ["plot", "--help"]):
+    for argv in (["--help"], ["train", "--help"], ["export", "--help"], ["evaluate", "--help"], ["plot", "--help"],
+                 ["merge", "--help"]):
         with pytest.raises(SystemExit):
             main(argv)
         assert "examples:" in capsys.readouterr().out

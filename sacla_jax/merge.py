@@ -1,0 +1,354 @@
+"""`sacla-jax merge OUT RUN1 RUN2 ...`: join run directories trained as separate programs.
+
+The paper's grid is split by method over several device calls (one call may run 10 minutes),
+and sweeps are trained on different machines. A run's PRNG key depends only on its seed
+(trainer.run_keys), so the parts hold the very runs one program would have trained; joining
+their small result files gives a run directory that `sacla-jax plot` and `python -m
+experiments.paper --report-only` read exactly as one. Only `methods` may differ between the
+parts; the runs are joined method-major, in the order the parts are given, so the merged
+config.json's runs() is the merged runs.json. Checkpoints are not merged (too large): the
+merged directory cannot be evaluated again, resumed or exported; its parts can.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import secrets
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from sacla_jax.checkpoint import write_json_atomic
+from sacla_jax.config import Config, ConfigError
+from sacla_jax.evaluate_cli import npz_kind, summarize, summary_keys
+
+MERGED_FROM = "merged_from.json"
+OPTIONAL = ("metrics.jsonl", "roa.json", "roa_points.npz")
+# roa.json fields that belong to the merged directory, not to an evaluation setting
+ROA_OWN = ("run_dir", "runs", "methods")
+
+
+@dataclasses.dataclass
+class Part:
+    """One input run directory, read into memory (all its files are small)."""
+
+    path: Path
+    raw_config: dict
+    config: Config
+    runs: list[dict]
+    metrics: list[dict] | None = None
+    roa: dict | None = None
+    points: dict[str, np.ndarray] | None = None
+    summary: dict | None = None
+
+    @property
+    def has(self) -> dict[str, bool]:
+        return {"metrics.jsonl": self.metrics is not None, "roa.json": self.roa is not None,
+                "roa_points.npz": self.points is not None}
+
+
+def read_part(path: Path) -> Part:
+    path = Path(path)
+    for name in ("config.json", "runs.json"):
+        if not (path / name).is_file():
+            raise ConfigError(f"RUN: {path} has no {name}, so it is not a run directory")
+    raw = json.loads((path / "config.json").read_text())
+    try:
+        config = Config.from_dict(raw)
+    except ConfigError as err:
+        raise ConfigError(f"config.json: {path}: {err}") from None
+    part = Part(path, raw, config, json.loads((path / "runs.json").read_text()))
+    if (path / "metrics.jsonl").is_file():
+        part.metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines() if line]
+    if (path / "roa.json").is_file():
+        part.roa = json.loads((path / "roa.json").read_text())
+    if (path / "roa_points.npz").is_file():
+        with np.load(path / "roa_points.npz") as data:
+            part.points = {name: data[name] for name in data.files}
+    if (path / "summary.json").is_file():
+        part.summary = json.loads((path / "summary.json").read_text())
+    return part
+
+
+# --------------------------------------------------------------------------------------
+# Pure joins: parts in, merged content out (ConfigError naming the field and the folders)
+
+
+def merge_config(parts: list[Part]) -> dict:
+    """The first part's config.json with the methods of every part, in order."""
+    first = parts[0]
+    mine = first.config.to_dict()
+    names = ["env"] + [f.name for f in dataclasses.fields(Config) if f.name not in ("env", "methods")]
+    for part in parts[1:]:
+        theirs = part.config.to_dict()
+        for name in names:
+            if mine[name] != theirs[name]:
+                why = ("runs of different envs cannot be joined" if name == "env" else
+                       "only methods may differ between merged runs, so that the merged config's runs() "
+                       "are the joined runs")
+                raise ConfigError(f"{name}: {first.path} has {mine[name]!r}, {part.path} has {theirs[name]!r}; {why}")
+    merged = dict(first.raw_config)
+    merged["methods"] = [m for part in parts for m in part.raw_config["methods"]]
+    return merged
+
+
+def run_offsets(parts: list[Part]) -> list[int]:
+    """Index of each part's first run in the merged directory."""
+    return list(np.cumsum([0] + [len(p.runs) for p in parts[:-1]]).tolist())
+
+
+def merge_runs(parts: list[Part], merged_config: dict) -> list[dict]:
+    """runs.json rows of every part, re-indexed 0..N-1; refuses a run held twice."""
+    seen: dict[tuple, Path] = {}
+    rows = []
+    for part, offset in zip(parts, run_offsets(parts), strict=True):
+        if part.runs != part.config.runs():
+            raise ConfigError(f"runs.json: {part.path}: the rows do not match its config.json's runs()")
+        for row in part.runs:
+            key = (row["method"], row["seed"])
+            if key in seen:
+                raise ConfigError(
+                    f"runs: method {key[0]!r} seed {key[1]} is in both {seen[key]} and {part.path}; "
+                    "a run may be merged once"
+                )
+            seen[key] = part.path
+            rows.append({**row, "run": row["run"] + offset})
+    # Cannot fail once only methods differ; guards the promise that config and runs agree.
+    if Config.from_dict(merged_config).runs() != rows:
+        raise ConfigError("runs: the joined runs are not the merged config's runs() (seeds or sweep differ?)")
+    return rows
+
+
+def _check_row(part: Part, row: dict, where: str) -> None:
+    """`row` (metrics or roa.json) belongs to a run of `part`: index, method and seed agree."""
+    run = row.get("run")
+    if not isinstance(run, int) or not 0 <= run < len(part.runs):
+        raise ConfigError(f"{where}: {part.path}: run {run!r} is not in its runs.json ({len(part.runs)} runs)")
+    info = part.runs[run]
+    if (row.get("method"), row.get("seed")) != (info["method"], info["seed"]):
+        raise ConfigError(
+            f"{where}: {part.path}: run {run} is {row.get('method')!r} seed {row.get('seed')}, but "
+            f"runs.json has {info['method']!r} seed {info['seed']}"
+        )
+
+
+def merge_metrics(parts: list[Part]) -> list[dict]:
+    """metrics.jsonl rows with the merged run index, sorted by (step, run) as one program logs them."""
+    last = {}
+    rows = []
+    for part, offset in zip(parts, run_offsets(parts), strict=True):
+        for row in part.metrics:
+            _check_row(part, row, "metrics.jsonl")
+            rows.append({**row, "run": row["run"] + offset})  # same key order: lines stay identical
+        last[part.path] = max((r["step"] for r in part.metrics), default=0)
+    # Parts that stopped at different steps would give curves that end at different steps.
+    if len(set(last.values())) > 1:
+        (a, sa), (b, sb) = min(last.items(), key=lambda kv: kv[1]), max(last.items(), key=lambda kv: kv[1])
+        raise ConfigError(
+            f"metrics.jsonl: {a} reaches step {sa}, {b} step {sb}; train (--resume) every part to the same step"
+        )
+    rows.sort(key=lambda r: (r["step"], r["run"]))
+    return rows
+
+
+def merge_roa(parts: list[Part], out: Path) -> dict:
+    """roa.json: the evaluation settings (checked equal), every run's row, methods re-summarized."""
+    first = parts[0].roa
+    for part in parts[1:]:
+        for name in sorted((set(first) | set(part.roa)) - set(ROA_OWN)):
+            if first.get(name) != part.roa.get(name):
+                raise ConfigError(
+                    f"roa.json {name}: {parts[0].path} has {first.get(name)!r}, {part.path} has "
+                    f"{part.roa.get(name)!r}; evaluate every part with the same settings"
+                )
+    rows = []
+    for part, offset in zip(parts, run_offsets(parts), strict=True):
+        if [r.get("run") for r in part.roa["runs"]] != list(range(len(part.runs))):
+            raise ConfigError(f"roa.json runs: {part.path}: the rows are not the runs of its runs.json")
+        for row in part.roa["runs"]:
+            _check_row(part, row, "roa.json runs")
+            rows.append({**row, "run": row["run"] + offset})
+    return {**first, "run_dir": str(out), "runs": rows, "methods": summarize(rows, summary_keys(rows))}
+
+
+def merge_points(parts: list[Part]) -> dict[str, np.ndarray]:
+    """roa_points.npz: points* kept once (checked equal), per-run arrays joined, surface_*
+    joined with surface_run moved to the merged run index."""
+    first = parts[0].points
+    for part in parts[1:]:
+        if set(part.points) != set(first):
+            name = sorted(set(part.points) ^ set(first))[0]
+            have, lack = (parts[0], part) if name in first else (part, parts[0])
+            raise ConfigError(
+                f"roa_points.npz {name}: in {have.path} but not in {lack.path}; "
+                "evaluate every part with the same settings (--no-surface, --box, --estimators)"
+            )
+    out = {}
+    offsets = run_offsets(parts)
+    for name in first:
+        kind = npz_kind(name)
+        if kind == "points":
+            for part in parts[1:]:
+                a, b = first[name], part.points[name]
+                if a.shape != b.shape or a.dtype != b.dtype or not np.array_equal(a, b):
+                    raise ConfigError(
+                        f"roa_points.npz {name}: the test points of {parts[0].path} and {part.path} differ; "
+                        "evaluate every part on the same points (--points, --box)"
+                    )
+            out[name] = first[name]
+            continue
+        pieces = []
+        for part, offset in zip(parts, offsets, strict=True):
+            arr = part.points[name]
+            rows = len(part.runs) if kind == "run" else len(part.points["surface_run"])
+            if arr.ndim == 0 or arr.shape[0] != rows:
+                raise ConfigError(
+                    f"roa_points.npz {name}: {part.path}: leading axis {arr.shape[:1]}, expected {rows} "
+                    f"({'runs' if kind == 'run' else 'surface runs'})"
+                )
+            pieces.append(arr + offset if name == "surface_run" else arr)
+        out[name] = np.concatenate(pieces)
+    return out
+
+
+def merge_summary(parts: list[Part]) -> dict | None:
+    """summary.json when every part finished: wall times summed, per-run rows re-indexed, the
+    parts' own summaries kept. None otherwise (experiments.paper then reports the step reached)."""
+    if any(p.summary is None for p in parts):
+        return None
+    steps = {p.summary.get("steps") for p in parts}
+    if len(steps) > 1:
+        raise ConfigError(f"summary.json steps: the parts finished at different steps {sorted(steps)}")
+    pairs = list(zip(parts, run_offsets(parts), strict=True))
+    joined = lambda key: [{**r, "run": r["run"] + off} for p, off in pairs for r in p.summary.get(key, [])]
+    return {
+        "steps": steps.pop(),
+        "runs": sum(len(p.runs) for p in parts),
+        "wall_s": float(sum(p.summary["wall_s"] for p in parts)),
+        "failed_runs": joined("failed_runs"),
+        "final": joined("final"),
+        "parts": [{"path": str(p.path), "summary": p.summary} for p in parts],
+    }
+
+
+# --------------------------------------------------------------------------------------
+# The merged directory: built beside OUT, renamed into place when complete
+
+
+def _check_paths(out: Path, inputs: list[Path], overwrite: bool) -> None:
+    if len(inputs) < 2:
+        raise ConfigError("RUN: give at least two run directories to merge")
+    resolved = [p.resolve() for p in inputs]
+    for i, path in enumerate(inputs):
+        if not path.is_dir():
+            raise ConfigError(f"RUN: {path} does not exist or is not a folder")
+        if resolved[i] in resolved[:i]:
+            raise ConfigError(f"RUN: {path} is given twice")
+        if resolved[i] == out.resolve() or out.resolve() in resolved[i].parents:
+            raise ConfigError(f"OUT: {out} is (or holds) the input {path}; choose another OUT")
+    if out.exists():
+        if not out.is_dir():
+            raise ConfigError(f"OUT: {out} exists and is not a folder")
+        if any(out.iterdir()) and not overwrite:
+            raise ConfigError(f"OUT: {out} exists and is not empty; use --overwrite to replace it, or another OUT")
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _write_npz_atomic(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name.removesuffix(".npz") + ".tmp.npz")  # savez appends .npz otherwise
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
+    """Join `inputs` into the run directory `out`; return what was merged (see describe)."""
+    out, inputs = Path(out), [Path(p) for p in inputs]
+    _check_paths(out, inputs, overwrite)
+    parts = [read_part(p) for p in inputs]
+    for name in OPTIONAL:
+        have = [p for p in parts if p.has[name]]
+        if have and len(have) < len(parts):
+            lack = next(p for p in parts if not p.has[name])
+            raise ConfigError(f"{name}: {have[0].path} has one, {lack.path} has none; every part needs it, or none")
+
+    # Everything is joined (and checked) in memory before anything is written.
+    config = merge_config(parts)
+    files = {"config.json": config, "runs.json": merge_runs(parts, config)}
+    if parts[0].metrics is not None:
+        files["metrics.jsonl"] = "".join(json.dumps(r) + "\n" for r in merge_metrics(parts))
+    if parts[0].roa is not None:
+        files["roa.json"] = merge_roa(parts, out)
+    if parts[0].points is not None:
+        files["roa_points.npz"] = merge_points(parts)
+    summary = merge_summary(parts)
+    if summary is not None:
+        files["summary.json"] = summary
+    offsets = run_offsets(parts)
+    files[MERGED_FROM] = {
+        "inputs": [
+            {"path": str(p.path.resolve()), "methods": list(p.raw_config["methods"]), "runs": len(p.runs),
+             "first_run": off, "finished": p.summary is not None}
+            for p, off in zip(parts, offsets, strict=True)
+        ],
+        "files": sorted(files) + [MERGED_FROM],
+        "checkpoints": "not merged (too large): evaluate, resume or export the inputs",
+    }
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.name}.tmp-{secrets.token_hex(4)}")
+    tmp.mkdir()
+    try:
+        for name, content in files.items():
+            if name.endswith(".npz"):
+                _write_npz_atomic(tmp / name, content)
+            elif name.endswith(".jsonl"):
+                _write_text_atomic(tmp / name, content)
+            else:
+                write_json_atomic(tmp / name, content)
+        _install(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # gone already unless a write failed
+    return {"out": out, "runs": files["runs.json"], "files": list(files), "parts": files[MERGED_FROM]["inputs"]}
+
+
+def _install(tmp: Path, out: Path) -> None:
+    """Rename the complete `tmp` to `out`; an old `out` (checked replaceable) is moved aside first."""
+    if not out.exists():
+        tmp.rename(out)
+        return
+    old = out.with_name(f"{out.name}.old-{secrets.token_hex(4)}")
+    out.rename(old)
+    tmp.rename(out)
+    shutil.rmtree(old)
+
+
+def describe(info: dict) -> str:
+    """A few lines: runs per method and where they came from, the files written."""
+    lines = [f"merged {len(info['parts'])} run directories into {info['out']}: {len(info['runs'])} runs"]
+    for part in info["parts"]:
+        mine = info["runs"][part["first_run"] : part["first_run"] + part["runs"]]
+        for method in dict.fromkeys(r["method"] for r in mine):
+            seeds = [r["seed"] for r in mine if r["method"] == method]
+            lines.append(f"  {method:<14} {len(seeds)} run(s), seeds {', '.join(map(str, seeds))}  from {part['path']}")
+    lines.append(f"files: {', '.join(info['files'])}")
+    if "summary.json" not in info["files"]:
+        lines.append("no summary.json: not every part has one (a part stopped before total_steps)")
+    lines.append("checkpoints are not merged: evaluate, resume or export the inputs")
+    return "\n".join(lines)
+
+
+def merged_note(run_dir: Path) -> str | None:
+    """Why `run_dir` has no checkpoints when `sacla-jax merge` wrote it; None otherwise."""
+    path = Path(run_dir) / MERGED_FROM
+    if not path.is_file():
+        return None
+    inputs = [str(i["path"]) for i in json.loads(path.read_text()).get("inputs", [])]
+    return (f"{run_dir} was joined by `sacla-jax merge` and holds no checkpoints; "
+            f"evaluate, resume or export its parts instead: {', '.join(inputs)}")

@@ -1,0 +1,397 @@
+"""`sacla-jax merge`: fake run directories in the real layout (no training, no compile)."""
+
+import json
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sacla_jax.checkpoint import write_json_atomic
+from sacla_jax.config import Config, ConfigError, preset
+from sacla_jax.evaluate_cli import STD_NOTE, summarize
+from sacla_jax.merge import merge_dirs
+
+METHODS = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5")
+SMALL = dict(total_steps=300, learning_starts=100, batch_size=32, log_every=100)
+STEPS = (100, 200, 300)
+# What evaluate_run summarizes per method (reach_error_max is a per-run row value only).
+KEYS = ["roa_wm_sample", "roa_true", "sublevel_true", "level_true"]
+N_POINTS = 25
+
+
+def _rng(*key):
+    """Data depend on (method, seed, ...) only, as a run's do: the same run in any program."""
+    return np.random.default_rng(zlib.crc32(repr(key).encode()))
+
+
+def fake_run(path, methods=METHODS, seeds=2, evaluated=True, finished=True, metrics=True, **overrides):
+    """A run directory as train + evaluate write it: config.json, runs.json, metrics.jsonl,
+    roa.json, roa_points.npz (pendulum layout, 25 points) and summary.json."""
+    config = preset(overrides.pop("env", "pendulum"), methods=tuple(methods), seeds=seeds, **{**SMALL, **overrides})
+    runs = config.runs()
+    path.mkdir(parents=True)
+    write_json_atomic(path / "config.json", config.to_dict())
+    write_json_atomic(path / "runs.json", runs)
+    if metrics:
+        with (path / "metrics.jsonl").open("w") as fh:
+            for step in STEPS:
+                for info in runs:
+                    g = _rng(info["method"], info["seed"], step)
+                    row = {"step": step, **info, "critic_loss": float(g.normal()), "episode_return": float(g.uniform()),
+                           "roa_true": float(100 * g.uniform()), "failed": False}
+                    fh.write(json.dumps(row) + "\n")
+    if evaluated:
+        ax = np.linspace(-2, 2, 5)
+        th, td = np.meshgrid(ax, ax, indexing="ij")
+        points = np.stack([0 * th.ravel(), th.ravel(), 0 * th.ravel(), td.ravel()], -1).astype(np.float32)
+        per_run = {k: [] for k in ("lie_wm_sample", "lie_true", "v", "action", "reach_error")}
+        rows = []
+        for info in runs:
+            g = _rng(info["method"], info["seed"])
+            arr = {"lie_wm_sample": g.normal(size=N_POINTS), "lie_true": g.normal(size=N_POINTS),
+                   "v": g.uniform(size=N_POINTS), "action": g.uniform(-1, 1, (N_POINTS, 1)),
+                   "reach_error": g.uniform(size=N_POINTS)}
+            for k, v in arr.items():
+                per_run[k].append(v.astype(np.float32))
+            rows.append({**info, "roa_wm_sample": float(100 * np.mean(arr["lie_wm_sample"] < 0)),
+                         "roa_true": float(100 * np.mean(arr["lie_true"] < 0)), "sublevel_true": float(g.uniform()),
+                         "level_true": None if info["seed"] == 0 else float(g.uniform()),
+                         "reach_error_max": float(arr["reach_error"].max())})
+        first = {}
+        for info in runs:
+            first.setdefault(info["method"], info)
+        surf = {k: [] for k in ("v_samples", "log_density", "v_true", "alive")}
+        for info in first.values():
+            g = _rng(info["method"], info["seed"], "surface")
+            surf["v_samples"].append(g.uniform(size=(7, 10)))
+            surf["log_density"].append(g.normal(size=(7, 10)))
+            surf["v_true"].append(g.uniform(size=7))
+            surf["alive"].append(np.array([1, 1, 1, 1, 1, 0, 0], float))
+        arrays = {"points": points, **{k: np.stack(v) for k, v in per_run.items()},
+                  **{f"surface_{k}": np.stack(v).astype(np.float32) for k, v in surf.items()},
+                  "surface_run": np.array([i["run"] for i in first.values()]),
+                  "surface_method": np.array(list(first)),
+                  "run_method": np.array([r["method"] for r in runs]), "run_seed": np.array([r["seed"] for r in runs])}
+        np.savez_compressed(path / "roa_points.npz", **arrays)
+        write_json_atomic(path / "roa.json", {
+            "run_dir": str(path), "env": config.env, "step": STEPS[-1], "estimators": ["wm_sample", "true"],
+            "num_samples": 4, "seed": 0, "point_sets": {"main": {"box": 2.0, "points_per_axis": 5, "n": N_POINTS}},
+            "units": "roa_* in %", "std": STD_NOTE, "runs": rows, "methods": summarize(rows, KEYS),
+        })
+    if finished:
+        final = [{**info, "episode_return": float(_rng(info["method"], info["seed"], "final").uniform())}
+                 for info in runs]
+        write_json_atomic(path / "summary.json", {"failed_runs": [], "steps": STEPS[-1], "runs": len(runs),
+                                                  "wall_s": 60.0 * len(methods), "final": final})
+    return path
+
+
+def split_run(src: Path, dst: Path, methods) -> Path:
+    """The runs of `methods` of the run directory `src`, as a program that trained only them
+    (same seeds) would have written them. Also used by hand on a real directory."""
+    src, dst = Path(src), Path(dst)
+    raw = json.loads((src / "config.json").read_text())
+    raw["methods"] = list(methods)
+    runs = Config.from_dict(raw).runs()
+    old = {(r["method"], r["seed"]): r["run"] for r in json.loads((src / "runs.json").read_text())}
+    index = [old[(r["method"], r["seed"])] for r in runs]  # new index -> old index
+    new_of = {o: n for n, o in enumerate(index)}
+    dst.mkdir(parents=True)
+    write_json_atomic(dst / "config.json", raw)
+    write_json_atomic(dst / "runs.json", runs)
+    if (src / "metrics.jsonl").is_file():
+        lines = [json.loads(line) for line in (src / "metrics.jsonl").read_text().splitlines() if line]
+        (dst / "metrics.jsonl").write_text("".join(
+            json.dumps({**r, "run": new_of[r["run"]]}) + "\n" for r in lines if r["run"] in new_of))
+    if (src / "roa.json").is_file():
+        roa = json.loads((src / "roa.json").read_text())
+        rows = [{**roa["runs"][o], "run": n} for n, o in enumerate(index)]
+        labels = dict.fromkeys(r["method"] for r in runs)
+        write_json_atomic(dst / "roa.json", {**roa, "run_dir": str(dst), "runs": rows,
+                                             "methods": {m: roa["methods"][m] for m in labels}})
+    if (src / "roa_points.npz").is_file():
+        with np.load(src / "roa_points.npz") as data:
+            src_arrays = {k: data[k] for k in data.files}
+        keep = [i for i, r in enumerate(src_arrays.get("surface_run", [])) if int(r) in new_of]
+        arrays = {}
+        for name, arr in src_arrays.items():
+            if name.startswith("points"):
+                arrays[name] = arr
+            elif name == "surface_run":
+                arrays[name] = np.array([new_of[int(arr[i])] for i in keep])
+            elif name.startswith("surface_"):
+                arrays[name] = arr[keep]
+            else:
+                arrays[name] = arr[index]
+        np.savez_compressed(dst / "roa_points.npz", **arrays)
+    if (src / "summary.json").is_file():
+        summary = json.loads((src / "summary.json").read_text())
+        pick = lambda rows: [{**r, "run": new_of[r["run"]]} for r in rows if r["run"] in new_of]
+        write_json_atomic(dst / "summary.json", {
+            **summary, "runs": len(runs), "wall_s": summary["wall_s"] * len(runs) / summary["runs"],
+            "final": pick(summary["final"]), "failed_runs": pick(summary["failed_runs"])})
+    return dst
+
+
+def read_npz(path):
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def assert_same_dirs(merged: Path, original: Path):
+    """Every merged file equals the one-program directory's (roa.json's run_dir aside)."""
+    for name in ("config.json", "runs.json"):
+        assert json.loads((merged / name).read_text()) == json.loads((original / name).read_text()), name
+    assert (merged / "metrics.jsonl").read_bytes() == (original / "metrics.jsonl").read_bytes()
+    roa_m, roa_o = (json.loads((d / "roa.json").read_text()) for d in (merged, original))
+    assert roa_m.pop("run_dir") == str(merged)
+    roa_o.pop("run_dir")
+    assert roa_m == roa_o
+    npz_m, npz_o = read_npz(merged / "roa_points.npz"), read_npz(original / "roa_points.npz")
+    assert sorted(npz_m) == sorted(npz_o)
+    for name in npz_o:
+        assert npz_m[name].dtype == npz_o[name].dtype, name
+        np.testing.assert_array_equal(npz_m[name], npz_o[name], err_msg=name)
+
+
+# --------------------------------------------------------------------------------------
+
+
+def test_merged_halves_equal_the_one_program_directory(tmp_path):
+    original = fake_run(tmp_path / "grid")
+    a = split_run(original, tmp_path / "a", METHODS[:2])
+    b = split_run(original, tmp_path / "b", METHODS[2:])
+    assert json.loads((b / "runs.json").read_text())[0]["run"] == 0  # the halves count from 0
+    merge_dirs(tmp_path / "merged", [a, b])
+    assert_same_dirs(tmp_path / "merged", original)
+    summary = json.loads((tmp_path / "merged" / "summary.json").read_text())
+    want = json.loads((original / "summary.json").read_text())
+    assert summary["final"] == want["final"] and summary["runs"] == 8 and summary["steps"] == 300
+    assert summary["wall_s"] == pytest.approx(want["wall_s"])
+    assert [p["path"] for p in summary["parts"]] == [str(a), str(b)]
+
+
+def test_three_parts_are_joined_in_input_order_and_reindexed(tmp_path):
+    groups = [("polyc:0.5",), ("sac",), ("sacla:0.5", "sacla:1")]
+    parts = [fake_run(tmp_path / f"p{i}", g, seeds=3) for i, g in enumerate(groups)]
+    out = tmp_path / "out"
+    merge_dirs(out, parts)
+    config = json.loads((out / "config.json").read_text())
+    assert config["methods"] == ["polyc:0.5", "sac", "sacla:0.5", "sacla:1"]
+    runs = json.loads((out / "runs.json").read_text())
+    assert [r["run"] for r in runs] == list(range(12))
+    assert [(r["method"], r["seed"]) for r in runs] == [(m, s) for g in groups for m in g for s in range(3)]
+    assert Config.from_dict(config).runs() == runs  # the config loads and reproduces runs.json
+
+    offsets = [0, 3, 6]
+    part_metrics = [[json.loads(x) for x in (p / "metrics.jsonl").read_text().splitlines()] for p in parts]
+    want = sorted(({**r, "run": r["run"] + off} for rows, off in zip(part_metrics, offsets, strict=True)
+                   for r in rows),
+                  key=lambda r: (r["step"], r["run"]))
+    got = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert got == want and len(got) == 12 * len(STEPS)
+    assert [r["run"] for r in got[:12]] == list(range(12)) and got[0]["step"] == 100
+
+    npz, pieces = read_npz(out / "roa_points.npz"), [read_npz(p / "roa_points.npz") for p in parts]
+    np.testing.assert_array_equal(npz["points"], pieces[0]["points"])
+    for name in ("lie_true", "action", "run_seed", "surface_v_samples"):
+        np.testing.assert_array_equal(npz[name], np.concatenate([p[name] for p in pieces]))
+    assert npz["surface_run"].tolist() == [0, 3, 6, 9]
+    assert npz["surface_method"].tolist() == config["methods"]
+    assert npz["run_method"].tolist() == [r["method"] for r in runs]
+
+
+def test_roa_json_rows_reindexed_and_methods_resummarized(tmp_path):
+    a = fake_run(tmp_path / "a", ("sac",), seeds=3)
+    b = fake_run(tmp_path / "b", ("sacla:0.5", "polyc:0.5"), seeds=3)
+    out = tmp_path / "out"
+    merge_dirs(out, [a, b])
+    roa = json.loads((out / "roa.json").read_text())
+    rows_a, rows_b = (json.loads((p / "roa.json").read_text())["runs"] for p in (a, b))
+    want_rows = rows_a + [{**r, "run": r["run"] + 3} for r in rows_b]
+    assert roa["runs"] == want_rows
+    assert roa["methods"] == json.loads(json.dumps(summarize(want_rows, KEYS)))
+    assert "reach_error_max" not in roa["methods"]["sac"] and roa["methods"]["sac"]["seeds"] == [0, 1, 2]
+    assert roa["run_dir"] == str(out)
+    first = json.loads((a / "roa.json").read_text())
+    assert {k: v for k, v in roa.items() if k not in ("run_dir", "runs", "methods")} == {
+        k: v for k, v in first.items() if k not in ("run_dir", "runs", "methods")}
+
+
+def test_summary_only_when_every_part_finished_and_provenance(tmp_path, capsys):
+    from sacla_jax.cli import main
+
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:], finished=False)
+    assert main(["merge", str(tmp_path / "out"), str(a), str(b)]) == 0
+    text = capsys.readouterr().out
+    assert "sacla:1" in text and "2 run(s), seeds 0, 1" in text and "roa_points.npz" in text
+    assert "no summary.json" in text and "not merged" in text
+    out = tmp_path / "out"
+    assert not (out / "summary.json").exists() and not (out / "checkpoints").exists()
+    prov = json.loads((out / "merged_from.json").read_text())
+    assert [(i["path"], i["methods"], i["first_run"]) for i in prov["inputs"]] == [
+        (str(a.resolve()), list(METHODS[:2]), 0), (str(b.resolve()), list(METHODS[2:]), 4)]
+    assert "summary.json" not in prov["files"] and "roa.json" in prov["files"]
+
+
+def test_merge_without_evaluation_joins_config_runs_and_metrics(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:1], evaluated=False)
+    b = fake_run(tmp_path / "b", METHODS[1:], evaluated=False)
+    merge_dirs(tmp_path / "out", [a, b])
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == ["config.json", "merged_from.json", "metrics.jsonl", "runs.json", "summary.json"]
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("env", "fetch_reach"), ("nlf_lr", 1e-3), ("total_steps", 400), ("seeds", 3), ("seed_offset", 5),
+     ("sweep", (("nlf_lr", (1e-4, 1e-3)),))],
+)
+def test_refuses_a_config_field_that_differs(tmp_path, field, value):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False, **{field: value})
+    with pytest.raises(ConfigError) as err:
+        merge_dirs(tmp_path / "out", [a, b])
+    msg = str(err.value)
+    assert msg.startswith(f"{field}:") and str(a) in msg and str(b) in msg
+    mine = json.loads((a / "config.json").read_text())[field]
+    assert repr(tuple(mine) if isinstance(mine, list) else mine) in msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_refuses_a_run_in_two_inputs(tmp_path):
+    a = fake_run(tmp_path / "a", ("sac", "sacla:0.5"))
+    b = fake_run(tmp_path / "b", ("sacla:0.5", "polyc:0.5"))
+    with pytest.raises(ConfigError, match=r"'sacla:0.5' seed 0 is in both .*a and .*b"):
+        merge_dirs(tmp_path / "out", [a, b])
+
+
+def _edit_json(path, fn):
+    data = json.loads(path.read_text())
+    fn(data)
+    write_json_atomic(path, data)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("step", 200), ("estimators", ["wm_sample"]), ("num_samples", 8),
+     ("point_sets", {"main": {"box": 1.0, "n": N_POINTS, "points_per_axis": 5}})],
+)
+def test_refuses_roa_json_of_other_evaluation_settings(tmp_path, field, value):
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    _edit_json(b / "roa.json", lambda d: d.update({field: value}))
+    with pytest.raises(ConfigError, match=f"roa.json {field}: .*a has .*b has {value!r}".replace("[", r"\[")):
+        merge_dirs(tmp_path / "out", [a, b])
+
+
+@pytest.mark.parametrize("name", ["roa.json", "roa_points.npz", "metrics.jsonl"])
+def test_refuses_a_result_file_present_in_only_some_inputs(tmp_path, name):
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    (b / name).unlink()
+    with pytest.raises(ConfigError, match=f"{name}: .*a has one, .*b has none"):
+        merge_dirs(tmp_path / "out", [a, b])
+
+
+def test_refuses_other_test_points_or_missing_arrays(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    arrays = read_npz(b / "roa_points.npz")
+    np.savez_compressed(b / "roa_points.npz", **{**arrays, "points": arrays["points"] * 0.5})
+    with pytest.raises(ConfigError, match="roa_points.npz points: the test points of .*a and .*b differ"):
+        merge_dirs(tmp_path / "out", [a, b])
+    np.savez_compressed(b / "roa_points.npz", **{k: v for k, v in arrays.items() if not k.startswith("surface_")})
+    with pytest.raises(ConfigError, match="roa_points.npz surface_alive: in .*a but not in .*b"):
+        merge_dirs(tmp_path / "out", [a, b])
+    np.savez_compressed(b / "roa_points.npz", **{**arrays, "lie_true": arrays["lie_true"][:3]})
+    with pytest.raises(ConfigError, match="roa_points.npz lie_true: .*b: leading axis"):
+        merge_dirs(tmp_path / "out", [a, b])
+
+
+def test_refuses_metrics_of_an_unknown_run_or_of_another_length(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False)
+    good = (b / "metrics.jsonl").read_text()
+    (b / "metrics.jsonl").write_text(good + json.dumps({"step": 300, "run": 4, "method": "sac", "seed": 0}) + "\n")
+    with pytest.raises(ConfigError, match=r"metrics.jsonl: .*b: run 4 is not in its runs.json \(4 runs\)"):
+        merge_dirs(tmp_path / "out", [a, b])
+    (b / "metrics.jsonl").write_text("".join(line + "\n" for line in good.splitlines() if '"step": 300' not in line))
+    with pytest.raises(ConfigError, match="metrics.jsonl: .*b reaches step 200, .*a step 300"):
+        merge_dirs(tmp_path / "out", [a, b])
+
+
+def test_refuses_bad_paths(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False)
+    with pytest.raises(ConfigError, match="at least two"):
+        merge_dirs(tmp_path / "out", [a])
+    with pytest.raises(ConfigError, match=f"RUN: {tmp_path / 'nowhere'} does not exist"):
+        merge_dirs(tmp_path / "out", [a, tmp_path / "nowhere"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="empty has no config.json"):
+        merge_dirs(tmp_path / "out", [a, tmp_path / "empty"])
+    with pytest.raises(ConfigError, match="given twice"):
+        merge_dirs(tmp_path / "out", [a, tmp_path / "a" / ".." / "a"])
+    with pytest.raises(ConfigError, match="OUT: .* is \\(or holds\\) the input"):
+        merge_dirs(a, [a, b], overwrite=True)
+    with pytest.raises(ConfigError, match="OUT: .* is \\(or holds\\) the input"):
+        merge_dirs(tmp_path, [a, b], overwrite=True)
+    assert (a / "config.json").is_file()
+
+
+def test_out_must_be_empty_unless_overwrite(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False)
+    out = tmp_path / "out"
+    out.mkdir()
+    merge_dirs(out, [a, b])  # an empty folder is fine
+    with pytest.raises(ConfigError, match="OUT: .*out exists and is not empty; use --overwrite"):
+        merge_dirs(out, [b, a])
+    merge_dirs(out, [b, a], overwrite=True)
+    assert json.loads((out / "config.json").read_text())["methods"] == list(METHODS[2:] + METHODS[:2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "out"]  # no tmp or old folder left
+
+
+def test_a_failed_write_leaves_no_half_written_out(tmp_path, monkeypatch):
+    import sacla_jax.merge as merge
+
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    out = tmp_path / "out"
+    merge_dirs(out, [a, b])
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(merge.np, "savez_compressed", boom)
+    with pytest.raises(OSError, match="disk full"):
+        merge_dirs(tmp_path / "new", [a, b])
+    with pytest.raises(OSError, match="disk full"):
+        merge_dirs(out, [a, b], overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "out"]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the old OUT is untouched
+
+
+
+def test_plot_on_the_merged_directory(tmp_path, capsys):
+    from sacla_jax.cli import main
+
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    out = tmp_path / "out"
+    assert main(["merge", str(out), str(a), str(b)]) == 0
+    assert main(["plot", str(out)]) == 0
+    pngs = sorted((out / "figures").glob("*.png"))
+    names = [p.name for p in pngs]
+    assert "fig2_pendulum_phase.png" in names and "fig3_curve_roa_true.png" in names
+    assert sum(n.startswith("fig4_value_surface_") for n in names) == 4
+    for p in pngs:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000, p
+    assert main(["merge", str(out), str(a), str(b)]) == 2
+    assert "not empty" in capsys.readouterr().err
+

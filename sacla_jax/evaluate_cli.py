@@ -90,6 +90,10 @@ def validate_args(args) -> tuple[str, ...]:
     run = Path(args.run)
     if not (run / "config.json").is_file():
         raise ConfigError(f"RUN: {run} has no config.json, so it is not a run directory")
+    from sacla_jax.merge import merged_note
+
+    if merged_note(run):
+        raise ConfigError(f"RUN: {merged_note(run)}")
     _positive_int("--points", args.points, 2)
     if args.box is not None and not (math.isfinite(args.box) and args.box > 0):
         raise ConfigError(f"--box: half width must be a positive finite number, got {args.box}")

@@ -24,6 +24,10 @@ def load_run_state(run_dir: Path, step: int | None = None):
     config_path = run_dir / "config.json"
     if not config_path.is_file():
         raise CheckpointError(f"{run_dir}: no config.json, so it is not a run directory")
+    from sacla_jax.merge import merged_note
+
+    if merged_note(run_dir):  # before building the trainer: say why there is no checkpoint
+        raise CheckpointError(merged_note(run_dir))
     config = Config.from_dict(json.loads(config_path.read_text()))
     trainer = make_train(config)
     like = jax.eval_shape(lambda: trainer.init(run_keys(config)))

@@ -39,6 +39,10 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
     if resume:
         if not config_path.is_file():
             raise RunDirError(f"--resume {out}: no config.json there, so it is not a run directory")
+        from sacla_jax.merge import merged_note
+
+        if merged_note(out):  # no checkpoints: resuming would silently train from step 0
+            raise RunDirError(f"--resume {out}: {merged_note(out)}")
         saved = Config.from_dict(json.loads(config_path.read_text()))
         if (out / "summary.json").is_file() and latest_step(out / "checkpoints") == saved.total_steps:
             raise RunDirError(f"--resume {out}: the run already finished ({saved.total_steps} steps)")

@@ -376,6 +376,24 @@ def test_a_failed_write_leaves_no_half_written_out(tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the old OUT is untouched
 
 
+def test_merged_dir_cannot_be_resumed_evaluated_or_exported(tmp_path, capsys):
+    from sacla_jax.checkpoint import CheckpointError
+    from sacla_jax.cli import main
+    from sacla_jax.export import load_run_state
+    from sacla_jax.run import RunDirError, prepare_run_dir
+
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False)
+    out = tmp_path / "out"
+    merge_dirs(out, [a, b])
+    with pytest.raises(RunDirError, match="joined by `sacla-jax merge` and holds no checkpoints.*a, .*b"):
+        prepare_run_dir(out, None, resume=True, overwrite=False)
+    with pytest.raises(CheckpointError, match="holds no checkpoints"):
+        load_run_state(out)
+    assert main(["evaluate", str(out)]) == 2
+    assert "holds no checkpoints; evaluate, resume or export its parts" in capsys.readouterr().err
+    assert (out / "metrics.jsonl").read_text().count("\n") == 8 * len(STEPS)  # nothing appended
+
 
 def test_plot_on_the_merged_directory(tmp_path, capsys):
     from sacla_jax.cli import main

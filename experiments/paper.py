@@ -62,6 +62,13 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
     timing = (f"training wall time {summary['wall_s'] / 60:.1f} min for all {summary['runs']} runs in one program"
               if summary else f"training stopped at its time limit at step {roa['step']:,} of "
               f"{config['total_steps']:,} (no summary.json), all {runs} runs in one program")
+    merged_path = run_dir / "merged_from.json"
+    if merged_path.is_file():  # `sacla-jax merge` joined parts trained as separate programs
+        programs = len(json.loads(merged_path.read_text())["inputs"])
+        how = f"in {programs} programs (split by method, same seeds; joined with sacla-jax merge)"
+        timing = (f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
+                  if summary else f"training reached step {roa['step']:,} of {config['total_steps']:,} "
+                  f"(not every part has a summary.json), {runs} runs {how}")
     lines = [
         f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
         f"{config['seeds']} seeds)",

@@ -413,3 +413,19 @@ def test_plot_on_the_merged_directory(tmp_path, capsys):
     assert main(["merge", str(out), str(a), str(b)]) == 2
     assert "not empty" in capsys.readouterr().err
 
+
+def test_paper_report_names_the_programs_of_a_merged_grid(tmp_path):
+    from experiments.paper import write_report
+
+    original = fake_run(tmp_path / "grid")
+    halves = [fake_run(tmp_path / "a", METHODS[:2]), fake_run(tmp_path / "b", METHODS[2:])]
+    merge_dirs(tmp_path / "merged", halves)
+    report = lambda run: write_report("pendulum", run, tmp_path / "r.md", "cmd", "cpu")
+    text = report(tmp_path / "merged")
+    assert "training wall time 4.0 min summed for 8 runs in 2 programs (split by method, same seeds; " \
+           "joined with sacla-jax merge)" in text and "one program" not in text
+    assert "runs in one program" in report(original)
+    (tmp_path / "merged" / "summary.json").unlink()
+    text = report(tmp_path / "merged")
+    assert "training reached step 300 of 300" in text and "8 runs in 2 programs" in text
+    assert "one program" not in text

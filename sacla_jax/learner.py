@@ -106,24 +106,23 @@ def init_learner(nets: Networks, config: Config, key, obs_size: int, action_size
 
 def actor_forward(nets: Networks, actor_params, x, next_obs):
     """The actor's (mean, log_std) on x and on x' from ONE forward pass over [x; x'], and
-    its VJP (for `actor_loss_and_grad`)."""
-    (mean, log_std), pi_vjp = jax.vjp(
-        lambda ap: nets.actor.apply(ap, jnp.concatenate([x, next_obs]), method=Actor.gaussian), actor_params
+    its VJP on the x half (for `actor_loss_and_grad`); the backward skips the x' rows."""
+    (pi_x, pi_next), pi_vjp = jax.vjp(
+        lambda ap: nets.actor.apply(ap, x, next_obs, method=Actor.gaussian_pair), actor_params
     )
-    n = x.shape[0]
-    return (mean[:n], log_std[:n]), (mean[n:], log_std[n:]), pi_vjp
+    return pi_x, pi_next, pi_vjp
 
 
 def actor_loss_and_grad(nets: Networks, critic_params, x, pi_x, pi_vjp, alpha, key):
     """SAC's actor loss on x and its gradient w.r.t. the actor params, carried back through
-    the forward pass `actor_forward` already did (its cotangent is zero on the x' half)."""
+    the forward pass `actor_forward` already did (x' is a constant there)."""
 
     def loss(pi):
         action, logp = tanh_gaussian(*pi).sample_and_log_prob(seed=key)
         return sac.actor_loss(nets.critic.apply(critic_params, x, action), logp, alpha), logp
 
     (value, logp), pi_grad = jax.value_and_grad(loss, has_aux=True)(pi_x)
-    (grads,) = pi_vjp(jax.tree_util.tree_map(lambda gr: jnp.concatenate([gr, jnp.zeros_like(gr)]), pi_grad))
+    (grads,) = pi_vjp((pi_grad, jax.tree_util.tree_map(jnp.zeros_like, pi_grad)))
     return value, logp, grads
 
 

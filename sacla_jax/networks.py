@@ -23,25 +23,68 @@ class MLP(nn.Module):
         return nn.Dense(self.out)(x)
 
 
+def leading_rows_dot_general(n: int):
+    """A `dot_general` for nn.Dense where only the first `n` rows of the input carry a
+    gradient. The forward is one matmul over all rows; the backward's two matmuls use the
+    first n rows only. Exact when the outputs' other rows are constants (stop_gradient):
+    the actor's one forward over [x; x'] is differentiated on x alone, and this saves the
+    x' half of its backward (about 11% of the gradient step's FLOPs)."""
+
+    @jax.custom_vjp
+    def dot(lhs, rhs):
+        return lhs @ rhs
+
+    def fwd(lhs, rhs):
+        return lhs @ rhs, (lhs, rhs)
+
+    def bwd(res, g):
+        lhs, rhs = res
+        g_top = g[:n]
+        d_lhs = jnp.concatenate([g_top @ rhs.T, jnp.zeros((lhs.shape[0] - n, lhs.shape[1]), lhs.dtype)])
+        return d_lhs, lhs[:n].T @ g_top
+
+    dot.defvjp(fwd, bwd)
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        if lhs.ndim != 2 or dimension_numbers != (((1,), (0,)), ((), ())):
+            raise ValueError(f"leading_rows_dot_general: a (rows, in) @ (in, out) matmul only, got {lhs.shape}")
+        return dot(lhs, rhs)
+
+    return dot_general
+
+
 class Actor(nn.Module):
     """Tanh-squashed diagonal Gaussian policy; log-std clipped as in SB3/sbx.
 
     `apply(params, obs)` gives the distribution; `apply(params, obs, method=Actor.gaussian)`
-    gives its (mean, log_std) alone, for the learner's one batched forward (see learner)."""
+    gives its (mean, log_std) alone; `method=Actor.gaussian_pair` gives them on x and on x'
+    from one forward, differentiable on x only (for the learner's batched forward)."""
 
     hidden: Sequence[int]
     action_size: int
     log_std_min: float = -20.0
     log_std_max: float = 2.0
 
-    @nn.compact
-    def gaussian(self, obs) -> tuple[jax.Array, jax.Array]:
+    def _heads(self, obs, dot_general=None):
         h = obs
         for width in self.hidden:
-            h = nn.relu(nn.Dense(width)(h))
-        mean = nn.Dense(self.action_size)(h)
-        log_std = jnp.clip(nn.Dense(self.action_size)(h), self.log_std_min, self.log_std_max)
+            h = nn.relu(nn.Dense(width, dot_general=dot_general)(h))
+        mean = nn.Dense(self.action_size, dot_general=dot_general)(h)
+        log_std = jnp.clip(nn.Dense(self.action_size, dot_general=dot_general)(h), self.log_std_min, self.log_std_max)
         return mean, log_std
+
+    @nn.compact
+    def gaussian(self, obs) -> tuple[jax.Array, jax.Array]:
+        return self._heads(obs)
+
+    @nn.compact
+    def gaussian_pair(self, x, x_next):
+        """((mean, log_std) on x, stop_gradient((mean, log_std) on x_next)), one forward pass
+        over [x; x_next] whose backward skips the x_next rows (same parameters as gaussian)."""
+        n = x.shape[0]
+        mean, log_std = self._heads(jnp.concatenate([x, x_next]), leading_rows_dot_general(n))
+        on_next = jax.lax.stop_gradient((mean[n:], log_std[n:]))
+        return (mean[:n], log_std[:n]), on_next
 
     def __call__(self, obs) -> distrax.Distribution:
         return tanh_gaussian(*self.gaussian(obs))

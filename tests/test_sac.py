@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from sacla_jax import sac
 from sacla_jax.config import preset
@@ -39,3 +40,37 @@ def test_actor_gradient_through_shared_forward_equals_direct_autodiff():
     mean_next, log_std_next = nets.actor.apply(actor_params, next_obs, method=type(nets.actor).gaussian)
     np.testing.assert_allclose(pi_next[0], mean_next, atol=1e-6)
     np.testing.assert_allclose(pi_next[1], log_std_next, atol=1e-6)
+
+
+def test_leading_rows_dot_general_is_exact_and_skips_the_other_rows_backward():
+    # Reference: autodiff of [x_top @ w ; stop_gradient(x_bottom @ w)] by plain matmuls.
+    from sacla_jax.networks import leading_rows_dot_general
+
+    n, m, d, k = 16, 48, 32, 24
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(1), 3)
+    lhs, w = jax.random.normal(kx, (n + m, d)), jax.random.normal(kw, (d, k))
+    cot = jax.random.normal(kg, (n, k))
+    dot = leading_rows_dot_general(n)
+    dims = (((1,), (0,)), ((), ()))
+
+    def ours(lhs, w):
+        return jnp.sum(dot(lhs, w, dims)[:n] * cot)
+
+    def ref(lhs, w):
+        return jnp.sum((lhs[:n] @ w) * cot)
+
+    np.testing.assert_allclose(dot(lhs, w, dims), lhs @ w, rtol=1e-6)
+    for g, r in zip(jax.grad(ours, (0, 1))(lhs, w), jax.grad(ref, (0, 1))(lhs, w), strict=True):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+
+    # The backward's matmuls cover n rows, not n + m: XLA's FLOP count of the gradient
+    # is below that of differentiating the full matmul with a zero cotangent on the rest.
+    def full(lhs, w):
+        return jnp.sum((lhs @ w) * jnp.concatenate([cot, jnp.zeros((m, k))]))
+
+    def flops(fn):
+        return jax.jit(jax.grad(fn, 1)).lower(lhs, w).compile().cost_analysis()["flops"]
+
+    assert flops(ours) < 0.7 * flops(full)
+    with pytest.raises(ValueError, match="leading_rows_dot_general"):
+        dot(lhs[None], w, (((2,), (0,)), ((), ())))

@@ -88,10 +88,16 @@ def update_flops(trainer, state) -> float:
     return float(cost.get("flops", 0.0))
 
 
-def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float) -> dict:
+def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0) -> dict:
+    """One row: the full training step of `num_runs` runs. The replay buffer has the
+    capacity of a full-length run of the env's preset (capacity 0), as in training: XLA's
+    handling of the buffer arrays costs time in proportion to their size."""
     seeds = max(1, num_runs // 4) if num_runs % 4 == 0 else num_runs
     methods = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5") if num_runs % 4 == 0 else ("sacla:0.5",)
-    config = preset(name, methods=methods, seeds=seeds, total_steps=10 * chunk * (chunks + 2))
+    full = preset(name)
+    capacity = capacity or full.buffer_capacity
+    steps = max(full.total_steps, capacity, chunk * (chunks + 2))
+    config = preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     t0 = time.perf_counter()
@@ -120,6 +126,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "floor_run_steps_per_s": floor_rate,
         "fraction_of_floor": rate / floor_rate if flops_per_run_step else float("nan"),
         "peak_memory_mb": peak_memory_bytes() / 2**20,
+        "buffer_capacity": config.buffer_capacity,
     }
 
 
@@ -134,6 +141,10 @@ def main(argv=None) -> int:
     parser.add_argument("--chunks", type=int, default=5, help="timed chunks (median reported)")
     parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
     parser.add_argument("--skip-env", action="store_true")
+    parser.add_argument(
+        "--capacity", type=int, default=0,
+        help="replay-buffer capacity per run (default: that of a full-length run of the env's preset)",
+    )
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     args = parser.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", args.precision)
@@ -154,16 +165,17 @@ def main(argv=None) -> int:
                 print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
 
     print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
-          "| peak MB |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "| peak MB | buffer |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     out["train"] = []
     for name in names:
         for num_runs in (int(r) for r in args.runs.split(",")):
-            row = bench_training(name, num_runs, args.chunk, args.chunks, peak)
+            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity)
             out["train"].append(row)
             print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
                   f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
                   f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
-                  f"{row['fraction_of_floor']:.0%} | {row['peak_memory_mb']:,.0f} |", flush=True)
+                  f"{row['fraction_of_floor']:.0%} | {row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} |",
+                  flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

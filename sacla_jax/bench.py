@@ -88,16 +88,22 @@ def update_flops(trainer, state) -> float:
     return float(cost.get("flops", 0.0))
 
 
-def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0) -> dict:
-    """One row: the full training step of `num_runs` runs. The replay buffer has the
-    capacity of a full-length run of the env's preset (capacity 0), as in training: XLA's
-    handling of the buffer arrays costs time in proportion to their size."""
+def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0):
+    """The config of one bench row: the paper's four methods when num_runs is a multiple of
+    4, else SACLA(0.5) seeds. The replay buffer has the capacity of a full-length run of the
+    env's preset (capacity 0), as in training: XLA's handling of the buffer arrays costs
+    time in proportion to their size."""
     seeds = max(1, num_runs // 4) if num_runs % 4 == 0 else num_runs
     methods = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5") if num_runs % 4 == 0 else ("sacla:0.5",)
     full = preset(name)
     capacity = capacity or full.buffer_capacity
     steps = max(full.total_steps, capacity, chunk * (chunks + 2))
-    config = preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity)
+    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity)
+
+
+def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0) -> dict:
+    """One row: full training-step throughput of `num_runs` runs (see bench_config)."""
+    config = bench_config(name, num_runs, chunk, chunks, capacity)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     t0 = time.perf_counter()

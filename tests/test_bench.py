@@ -1,0 +1,23 @@
+"""`make bench`'s row configs (no compiling): the runs and the buffer a row measures."""
+
+import pytest
+
+from sacla_jax.bench import bench_config
+from sacla_jax.config import ConfigError, preset
+
+
+@pytest.mark.parametrize("env", ["pendulum", "fetch_reach"])
+def test_row_has_the_buffer_of_a_full_length_run(env):
+    config = bench_config(env, 20, chunk=200, chunks=3)
+    assert config.buffer_capacity == preset(env).buffer_capacity
+    assert config.num_runs == 20
+    assert set(config.methods) == {"sac", "sacla:0.5", "sacla:1", "polyc:0.5"}
+
+
+def test_capacity_and_odd_run_counts():
+    config = bench_config("pendulum", 3, chunk=200, chunks=3, capacity=5000)
+    assert config.buffer_capacity == 5000
+    assert config.num_runs == 3 and config.methods == ("sacla:0.5",)
+    # a buffer smaller than one batch is refused by the config, naming the field
+    with pytest.raises(ConfigError, match="batch_size"):
+        bench_config("pendulum", 1, chunk=200, chunks=3, capacity=100)

@@ -150,9 +150,23 @@ def _check_metadata(meta: dict, expected: dict, where: Path) -> None:
             )
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write JSON through a temporary file and a rename: never a half-written file."""
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write text through a temporary file and a rename: never a half-written file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def write_json_atomic(path: Path, data) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def write_npz_atomic(path: Path, arrays: dict) -> None:
+    """np.savez_compressed through a temporary file and a rename."""
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(path.name.removesuffix(".npz") + ".tmp.npz")  # savez appends .npz otherwise
+    np.savez_compressed(tmp, **arrays)
     tmp.replace(path)

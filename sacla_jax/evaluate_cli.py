@@ -178,7 +178,7 @@ def evaluate_run(
     import jax
 
     from sacla_jax import roa
-    from sacla_jax.checkpoint import write_json_atomic
+    from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic
     from sacla_jax.export import load_run_state
 
     run_dir = Path(run_dir)
@@ -254,9 +254,7 @@ def evaluate_run(
         "runs": rows,
         "methods": summarize(rows, summary_keys(rows)),
     }
-    tmp = run_dir / "roa_points.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(run_dir / "roa_points.npz")
+    write_npz_atomic(run_dir / "roa_points.npz", arrays)
     write_json_atomic(run_dir / "roa.json", result)
     return result
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sacla_jax.checkpoint import write_json_atomic
+from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.evaluate_cli import npz_kind, summarize, summary_keys
 
@@ -255,18 +255,6 @@ def _check_paths(out: Path, inputs: list[Path], overwrite: bool) -> None:
             raise ConfigError(f"OUT: {out} exists and is not empty; use --overwrite to replace it, or another OUT")
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def _write_npz_atomic(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name.removesuffix(".npz") + ".tmp.npz")  # savez appends .npz otherwise
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
-
-
 def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
     """Join `inputs` into the run directory `out`; return what was merged (see describe)."""
     out, inputs = Path(out), [Path(p) for p in inputs]
@@ -307,9 +295,9 @@ def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
     try:
         for name, content in files.items():
             if name.endswith(".npz"):
-                _write_npz_atomic(tmp / name, content)
+                write_npz_atomic(tmp / name, content)
             elif name.endswith(".jsonl"):
-                _write_text_atomic(tmp / name, content)
+                write_text_atomic(tmp / name, content)
             else:
                 write_json_atomic(tmp / name, content)
         _install(tmp, out)

@@ -28,7 +28,7 @@ def leading_rows_dot_general(n: int):
     gradient. The forward is one matmul over all rows; the backward's two matmuls use the
     first n rows only. Exact when the outputs' other rows are constants (stop_gradient):
     the actor's one forward over [x; x'] is differentiated on x alone, and this saves the
-    x' half of its backward (about 11% of the gradient step's FLOPs)."""
+    x' half of its backward (about 10% of the gradient step's FLOPs on the CPU)."""
 
     @jax.custom_vjp
     def dot(lhs, rhs):

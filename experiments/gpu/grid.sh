@@ -10,7 +10,13 @@
 # ENV, STEPS, PRECISION, SETS, TRAIN_S, EVAL_S and METHODS override. A run's key depends
 # only on its seed, so the grid can be split by METHODS over several calls (each within the
 # 10-minute limit) and joined afterwards with `sacla-jax merge`: the runs are the same.
+# The halves are one program (methods are data), so the XLA cache of the first comes back as
+# xla_cache.tar; saved as .xla_cache.tar (git-ignored) and carried, the second skips compiling.
+# BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench row run in the time left.
 source experiments/gpu/setup.sh
+export SACLA_JAX_CACHE=/tmp/xla_cache
+mkdir -p "$SACLA_JAX_CACHE"
+[ -f .xla_cache.tar ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE"
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
 R=/tmp/grid-$ENV
 {
@@ -21,9 +27,11 @@ R=/tmp/grid-$ENV
   timeout "${EVAL_S:-100}" python3 -m sacla_jax evaluate "$R"
 } > "$OUT/run.log" 2>&1
 for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
 LEFT=$((585 - SECONDS))
 if [ "$LEFT" -gt 80 ]; then
-  timeout "$LEFT" python3 -m sacla_jax.bench --envs pendulum --skip-env --runs 320,1 --chunks 3 >> "$OUT/run.log" 2>&1
+  XLA_FLAGS="${BENCH_XLA:-}" timeout "$LEFT" python3 -m sacla_jax.bench \
+    ${BENCH:---envs pendulum --skip-env --runs 320,1 --chunks 3} >> "$OUT/run.log" 2>&1
 fi
 # The device tool returns at most 8 files: the GPU line goes into run.log.
 cat "$OUT/gpu.txt" >> "$OUT/run.log" && rm "$OUT/gpu.txt"

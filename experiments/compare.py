@@ -1,0 +1,120 @@
+"""Compare two grids that differ in one setting (say matmul precision), method by method.
+
+    python -m experiments.compare RUN_A RUN_B --labels highest,tf32 [--out FILE.md]
+
+Reads both run directories' metrics.jsonl and uses the in-training evaluations only, so
+grids of different lengths are compared on the steps both reached. Per method it gives the
+mean +- std over seeds of each ROA estimator, averaged over those evaluations and at the
+last common one, and the mean episode return over the last 10k common steps. The spread
+between seeds of one grid is the yardstick: a difference between the grids well inside it
+is not a measured effect of the setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sacla_jax.plots import read_metrics
+
+ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true")
+
+
+def _by_method(rows: list[dict], key: str, steps: set[int]) -> dict[str, dict[int, list[float]]]:
+    """{method: {run: [value at each step in `steps`, in step order]}} for rows carrying `key`."""
+    out: dict[str, dict[int, list[tuple[int, float]]]] = {}
+    for row in rows:
+        if row.get(key) is not None and row["step"] in steps:
+            out.setdefault(row["method"], {}).setdefault(row["run"], []).append((row["step"], row[key]))
+    return {m: {r: [v for _, v in sorted(vals)] for r, vals in runs.items()} for m, runs in out.items()}
+
+
+def _eval_steps(rows: list[dict]) -> set[int]:
+    return {row["step"] for row in rows if row.get("roa_wm_sample") is not None}
+
+
+def compare(rows_a: list[dict], rows_b: list[dict], return_window: int = 10_000) -> dict:
+    """Per-method summaries of both grids on their common evaluation steps."""
+    steps = _eval_steps(rows_a) & _eval_steps(rows_b)
+    if not steps:
+        raise ValueError("the two grids share no evaluation step: nothing to compare")
+    last = max(steps)
+    log_steps = {r["step"] for r in rows_a} & {r["step"] for r in rows_b}
+    window = {s for s in log_steps if last - return_window < s <= last}
+    result: dict = {"common_steps": sorted(steps), "last_step": last, "methods": {}}
+    for label, rows in (("a", rows_a), ("b", rows_b)):
+        for key in ESTIMATORS:
+            for method, runs in _by_method(rows, key, steps).items():
+                per_run = np.array(list(runs.values()))  # runs x steps
+                cell = result["methods"].setdefault(method, {}).setdefault(label, {})
+                cell[key] = {"all_evals": _stats(per_run.mean(axis=1)), "last": _stats(per_run[:, -1])}
+        for method, runs in _by_method(rows, "episode_return", window).items():
+            per_run = np.array([np.mean(v) for v in runs.values()])
+            result["methods"].setdefault(method, {}).setdefault(label, {})["return"] = _stats(per_run)
+    return result
+
+
+def _stats(values: np.ndarray) -> dict:
+    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": int(len(values))}
+
+
+def _cell(stats: dict | None) -> str:
+    return "-" if stats is None else f"{stats['mean']:.1f} +- {stats['std']:.1f}"
+
+
+def markdown(result: dict, labels: tuple[str, str]) -> str:
+    a, b = labels
+    steps = result["common_steps"]
+    lines = [
+        f"Common evaluation steps: {len(steps)}, from {steps[0]:,} to {steps[-1]:,}. Mean +- std over seeds.",
+        "",
+        f"| method | estimator | {a}, all evals | {b}, all evals | {a}, step {result['last_step']:,} "
+        f"| {b}, step {result['last_step']:,} |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for method, cells in sorted(result["methods"].items()):
+        for key in ESTIMATORS:
+            ca, cb = cells.get("a", {}).get(key), cells.get("b", {}).get(key)
+            lines.append(
+                f"| {method} | {key[4:]} | {_cell(ca and ca['all_evals'])} | {_cell(cb and cb['all_evals'])} "
+                f"| {_cell(ca and ca['last'])} | {_cell(cb and cb['last'])} |"
+            )
+    lines += ["", f"| method | return, {a} | return, {b} |", "| --- | ---: | ---: |"]
+    for method, cells in sorted(result["methods"].items()):
+        lines.append(
+            f"| {method} | {_cell(cells.get('a', {}).get('return'))} | {_cell(cells.get('b', {}).get('return'))} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_a", type=Path)
+    parser.add_argument("run_b", type=Path)
+    parser.add_argument("--labels", default="a,b", help="two names for the grids, comma-separated")
+    parser.add_argument("--out", type=Path, help="also write the tables (markdown) and a .json beside it")
+    args = parser.parse_args(argv)
+    labels = tuple(args.labels.split(","))
+    if len(labels) != 2:
+        parser.error(f"--labels needs two names, got {args.labels!r}")
+    for run in (args.run_a, args.run_b):
+        if not (run / "metrics.jsonl").is_file():
+            parser.error(f"{run}: no metrics.jsonl")
+    try:
+        result = compare(read_metrics(args.run_a / "metrics.jsonl"), read_metrics(args.run_b / "metrics.jsonl"))
+    except ValueError as err:
+        parser.error(str(err))
+    text = markdown(result, labels)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+        args.out.with_suffix(".json").write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""experiments.compare on hand-made metrics rows: common steps only, right means, clear refusal."""
+
+import pytest
+
+from experiments.compare import compare, markdown
+
+
+def _rows(method_values: dict, steps, ret=1000.0):
+    rows = []
+    for run, (method, offset) in enumerate(method_values.items()):
+        for step in steps:
+            row = {"step": step, "run": run, "method": method, "episode_return": ret + offset}
+            if step % 10 == 0:
+                row.update(roa_wm_sample=step + offset, roa_wm_mean=2.0 * offset, roa_true=offset)
+            rows.append(row)
+    return rows
+
+
+def test_compare_uses_common_steps_and_averages_per_run():
+    a = _rows({"sac": 0.0, "sacla:0.5": 1.0}, range(5, 45, 5))  # evals at 10, 20, 30, 40
+    b = _rows({"sac": 3.0, "sacla:0.5": 4.0}, range(5, 25, 5))  # evals at 10, 20
+    result = compare(a, b, return_window=10)
+    assert result["common_steps"] == [10, 20] and result["last_step"] == 20
+    sac_a = result["methods"]["sac"]["a"]
+    assert sac_a["roa_wm_sample"]["all_evals"]["mean"] == pytest.approx(15.0)  # steps 10 and 20 only
+    assert sac_a["roa_wm_sample"]["last"]["mean"] == pytest.approx(20.0)
+    assert result["methods"]["sacla:0.5"]["b"]["roa_wm_mean"]["all_evals"]["mean"] == pytest.approx(8.0)
+    assert result["methods"]["sac"]["b"]["return"]["mean"] == pytest.approx(1003.0)
+    text = markdown(result, ("highest", "tf32"))
+    assert "| sac | wm_sample | 15.0 +- 0.0 | 18.0 +- 0.0 | 20.0 +- 0.0 | 23.0 +- 0.0 |" in text
+
+
+def test_compare_refuses_grids_without_a_common_evaluation():
+    with pytest.raises(ValueError, match="no evaluation step"):
+        compare(_rows({"sac": 0.0}, [10]), _rows({"sac": 0.0}, [20]))

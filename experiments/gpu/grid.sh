@@ -12,7 +12,8 @@
 # 10-minute limit) and joined afterwards with `sacla-jax merge`: the runs are the same.
 # The halves are one program (methods are data), so the XLA cache of the first comes back as
 # xla_cache.tar; saved as .xla_cache.tar (git-ignored) and carried, the second skips compiling.
-# BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench row run in the time left.
+# BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
+# before TOTAL_S seconds (default 585; lower it when less device time is left).
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
@@ -28,7 +29,7 @@ R=/tmp/grid-$ENV
 } > "$OUT/run.log" 2>&1
 for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
-LEFT=$((585 - SECONDS))
+LEFT=$((${TOTAL_S:-585} - SECONDS))
 if [ "$LEFT" -gt 80 ]; then
   XLA_FLAGS="${BENCH_XLA:-}" timeout "$LEFT" python3 -m sacla_jax.bench \
     ${BENCH:---envs pendulum --skip-env --runs 320,1 --chunks 3} >> "$OUT/run.log" 2>&1

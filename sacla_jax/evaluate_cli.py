@@ -180,8 +180,10 @@ def evaluate_run(
     from sacla_jax import roa
     from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic
     from sacla_jax.export import load_run_state
+    from sacla_jax.run import enable_compile_cache
 
     run_dir = Path(run_dir)
+    enable_compile_cache()
     config, trainer, state, step = load_run_state(run_dir, checkpoint)
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
     env, nets = trainer.env.unwrapped, trainer.nets

@@ -279,22 +279,37 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
     return step, rows
 
 
-def enable_compile_cache() -> Path | None:
-    """Persistent XLA compilation cache: a second run of the same shapes skips compiling.
+def compile_cache_folder(environ=None) -> Path | None:
+    """Where the persistent XLA compilation cache lives, or None when it is off.
 
-    On by default on accelerators; opt-in on the CPU (SACLA_JAX_CACHE=DIR, or =on for the
-    default folder), where it was turned off while chasing a test-suite abort (traced to
-    indexing orbax-restored arrays) and has not been re-verified since. Default folder:
-    $XDG_CACHE_HOME/sacla_jax/xla, else ~/.cache/sacla_jax/xla; SACLA_JAX_CACHE=off disables it.
+    On by default on every backend: $XDG_CACHE_HOME/sacla_jax/xla, else
+    ~/.cache/sacla_jax/xla. SACLA_JAX_CACHE=DIR moves it; =off (or 0, none) disables it.
     """
     import os
 
-    setting = os.environ.get("SACLA_JAX_CACHE", "")
-    if setting.lower() in ("off", "0", "none") or (not setting and jax.default_backend() == "cpu"):
+    environ = os.environ if environ is None else environ
+    setting = environ.get("SACLA_JAX_CACHE", "").strip()
+    if setting.lower() in ("off", "0", "none", "false"):
         return None
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sacla_jax" / "xla"
-    folder = base if setting.lower() in ("", "on", "1") else Path(setting)
-    folder.mkdir(parents=True, exist_ok=True)
+    if setting.lower() in ("", "on", "1", "true"):
+        return Path(environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sacla_jax" / "xla"
+    return Path(setting).expanduser()
+
+
+def enable_compile_cache() -> Path | None:
+    """Persistent XLA compilation cache: a second run of the same shapes skips compiling.
+
+    The folder is `compile_cache_folder()`. On the CPU it was once opt-in, while an abort
+    in the test suite was chased; that was traced to eager indexing of orbax-restored
+    arrays (now avoided), and the whole suite passes with the cache on, cold and warm.
+    """
+    folder = compile_cache_folder()
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"SACLA_JAX_CACHE: cannot create the compile-cache folder {folder}: {err}") from err
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return folder

@@ -1,0 +1,66 @@
+"""The persistent XLA compilation cache: where it lives, and (slow, real processes) that a
+second identical run hits it and gives the same metrics byte for byte."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sacla_jax.run import compile_cache_folder
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_cache_folder_default_override_and_off(tmp_path):
+    assert compile_cache_folder({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "sacla_jax" / "xla"
+    assert compile_cache_folder({"SACLA_JAX_CACHE": "on", "XDG_CACHE_HOME": str(tmp_path)}) == (
+        tmp_path / "sacla_jax" / "xla"
+    )
+    assert compile_cache_folder({"SACLA_JAX_CACHE": str(tmp_path / "c")}) == tmp_path / "c"
+    for off in ("off", "OFF", "0", "none", "false"):
+        assert compile_cache_folder({"SACLA_JAX_CACHE": off}) is None
+    assert compile_cache_folder({}) == Path.home() / ".cache" / "sacla_jax" / "xla"
+
+
+def test_unusable_cache_folder_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    env = {"SACLA_JAX_CACHE": str(blocker / "xla")}
+    proc = subprocess.run(
+        [sys.executable, "-c", "from sacla_jax.run import enable_compile_cache; enable_compile_cache()"],
+        cwd=REPO, env={**_base_env(), **env}, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode != 0 and "SACLA_JAX_CACHE: cannot create the compile-cache folder" in proc.stderr
+
+
+def _base_env():
+    import os
+
+    return {k: v for k, v in os.environ.items() if k != "SACLA_JAX_CACHE"}
+
+
+ARGS = [
+    "--env", "pendulum", "--methods", "sacla:0.5", "--steps", "300", "--no-progress",
+    "--set", "learning_starts=100", "--set", "batch_size=32", "--set", "actor_hidden=[16]",
+    "--set", "critic_hidden=[16]", "--set", "nlf_hidden=[8]", "--set", "wm_hidden=[8]",
+    "--set", "log_every=100", "--set", "checkpoint_every=300", "--set", "eval_estimators=[]",
+]
+
+
+@pytest.mark.slow
+def test_second_run_hits_the_cache_and_matches(tmp_path):
+    cache = tmp_path / "cache"
+    env = {**_base_env(), "SACLA_JAX_CACHE": str(cache)}
+
+    def train(name):
+        cmd = [sys.executable, "-m", "sacla_jax", "train", *ARGS, "--out", str(tmp_path / name)]
+        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        return sorted(p.name for p in cache.iterdir())
+
+    cold = train("cold")
+    assert cold, "the first run wrote nothing to the cache"
+    warm = train("warm")
+    assert warm == cold, "the second, identical run compiled something new"
+    assert (tmp_path / "cold" / "metrics.jsonl").read_bytes() == (tmp_path / "warm" / "metrics.jsonl").read_bytes()

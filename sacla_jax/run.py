@@ -283,7 +283,7 @@ def compile_cache_folder(environ=None) -> Path | None:
     """Where the persistent XLA compilation cache lives, or None when it is off.
 
     On by default on every backend: $XDG_CACHE_HOME/sacla_jax/xla, else
-    ~/.cache/sacla_jax/xla. SACLA_JAX_CACHE=DIR moves it; =off (or 0, none) disables it.
+    ~/.cache/sacla_jax/xla. SACLA_JAX_CACHE=DIR moves it; =off (or 0, none, false) disables it.
     """
     import os
 

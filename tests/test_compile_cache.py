@@ -1,6 +1,7 @@
 """The persistent XLA compilation cache: where it lives, and (slow, real processes) that a
 second identical run hits it and gives the same metrics byte for byte."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -35,8 +36,6 @@ def test_unusable_cache_folder_is_a_clear_error(tmp_path):
 
 
 def _base_env():
-    import os
-
     return {k: v for k, v in os.environ.items() if k != "SACLA_JAX_CACHE"}
 
 

@@ -4,7 +4,10 @@ The full step is what training runs: env step of every run + buffer insert + one
 gradient step (NLF, WM, critics, actor, temperature, targets). Throughput is run-steps/s
 (env steps summed over runs), the median of several timed chunks after compilation.
 "Floor" = the step's FLOPs (XLA cost analysis) at this machine's measured float32 matmul
-peak; the bench prints the achieved fraction of it.
+peak; the bench prints the achieved fraction of it. "step MB" is the device memory the
+compiled chunk needs per device (XLA memory analysis); "peak MB" is the process's peak so
+far (device peak on accelerators, so it includes the matmul probe and earlier rows; the
+resident set on the CPU, compilation included).
 
   python -m sacla_jax.bench                        # both envs, 1 and 20 runs
   python -m sacla_jax.bench --envs pendulum --runs 1,20,80,320 --json out.json
@@ -47,6 +50,18 @@ def peak_memory_bytes() -> int:
         stats = device.memory_stats() or {}
         return int(stats.get("peak_bytes_in_use", 0))
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def program_memory_bytes(compiled) -> int:
+    """Device memory one device needs for a compiled program (XLA's memory analysis:
+    arguments + outputs - donated aliases + temporaries). Unlike the process peak, it
+    belongs to this program alone: on a GPU the peak also holds the matmul-peak probe and
+    every earlier row."""
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return 0
+    planned = stats.argument_size_in_bytes + stats.output_size_in_bytes - stats.alias_size_in_bytes
+    return int(max(getattr(stats, "peak_memory_in_bytes", 0) or 0, planned + stats.temp_size_in_bytes))
 
 
 def bench_env(name: str, batch_sizes=(1, 16, 64, 256), steps: int = 200) -> list[dict]:
@@ -131,6 +146,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "gflop_per_run_step": flops_per_run_step / 1e9,
         "floor_run_steps_per_s": floor_rate,
         "fraction_of_floor": rate / floor_rate if flops_per_run_step else float("nan"),
+        "program_memory_mb": program_memory_bytes(compiled) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
     }
@@ -171,7 +187,7 @@ def main(argv=None) -> int:
                 print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
 
     print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
-          "| peak MB | buffer |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "| step MB | peak MB | buffer |\n| --- " + "| ---: " * 11 + "|")
     out["train"] = []
     for name in names:
         for num_runs in (int(r) for r in args.runs.split(",")):
@@ -180,7 +196,8 @@ def main(argv=None) -> int:
             print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
                   f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
                   f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
-                  f"{row['fraction_of_floor']:.0%} | {row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} |",
+                  f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "
+                  f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} |",
                   flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -21,3 +21,17 @@ def test_capacity_and_odd_run_counts():
     # a buffer smaller than one batch is refused by the config, naming the field
     with pytest.raises(ConfigError, match="batch_size"):
         bench_config("pendulum", 1, chunk=200, chunks=3, capacity=100)
+
+
+def test_program_memory_counts_arguments_outputs_and_donation():
+    import jax
+    import jax.numpy as jnp
+
+    from sacla_jax.bench import program_memory_bytes
+
+    x = jnp.ones((256, 1024), jnp.float32)  # 1 MiB
+    kept = jax.jit(lambda a: a * 2.0).lower(x).compile()
+    donated = jax.jit(lambda a: a * 2.0, donate_argnums=0).lower(x).compile()
+    # input and output both live: 2 MiB; donated, the output reuses the input: 1 MiB
+    assert program_memory_bytes(kept) >= 2 * 2**20
+    assert 2**20 <= program_memory_bytes(donated) < 2 * 2**20

@@ -224,6 +224,15 @@ def evaluate_run(
         if "reach_error" in res:
             for r, row in enumerate(rows):
                 row[f"reach_error_max{sfx}"] = float(np.max(res["reach_error"][r]))
+        for r, row in enumerate(rows):
+            flat = roa.flatness(res["v"][r], {e: res[f"lie_{e}"][r] for e in estimators})
+            row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in flat.items()})
+            if flat["v_spread"] < roa.FLAT_V_SPREAD:
+                log(
+                    f"warning: run {row['run']} ({row['method']}, seed {row['seed']}): V is flat on the "
+                    f"{suffix or 'main'} box (max - min = {flat['v_spread']:.1e} of its median), so its "
+                    f"LV values are rounding-level and its ROA % there is not a stability estimate"
+                )
 
     if surface:
         first = {}
@@ -250,8 +259,9 @@ def evaluate_run(
         "num_samples": int(num_samples),
         "seed": int(seed),
         "point_sets": point_sets,
-        "units": "roa_* and sublevel_* in % of the test points; level_* is the sublevel value c "
-        "(null: every point decreases)",
+        "units": "roa_*, sublevel_* and undecided_* (LV exactly 0 or not finite) in % of the test "
+        "points; level_* is the sublevel value c (null: every point decreases); v_spread = "
+        "(max V - min V) / median V (below 1e-3: V is flat and the ROA % there means little)",
         "std": STD_NOTE,
         "runs": rows,
         "methods": summarize(rows, summary_keys(rows)),

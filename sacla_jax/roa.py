@@ -78,6 +78,27 @@ def roa_share(lie):
     return 100.0 * jnp.mean((lie < 0).astype(jnp.float32))
 
 
+FLAT_V_SPREAD = 1e-3
+
+
+def flatness(v, lies: dict) -> dict:
+    """How much the ROA % can mean on a point set (numpy, one run).
+
+    v_spread = (max V - min V) / median V over the finite points: a V that barely varies
+    (the paper's risk is minimised by a constant V = eps) makes every LV a rounding-level
+    number, and eq. 7 then counts signs of noise. undecided_<e> = % of points whose LV by
+    estimator e is exactly 0 or not finite: eq. 7 counts them as not decreasing.
+    """
+    v = np.asarray(v, np.float64)
+    v = v[np.isfinite(v)]
+    spread = float((v.max() - v.min()) / np.median(v)) if v.size and np.median(v) > 0 else float("nan")
+    out = {"v_spread": spread}
+    for name, lie in lies.items():
+        lie = np.asarray(lie)
+        out[f"undecided_{name}"] = float(100.0 * np.mean(~np.isfinite(lie) | (lie == 0)))
+    return out
+
+
 def roa_core(
     points,
     key,

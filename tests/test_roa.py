@@ -211,6 +211,9 @@ def test_cli_evaluate_writes_roa_json(evaluated, capsys):
     lie = data["lie_true"]
     for r, row in enumerate(result["runs"]):
         assert row["roa_true"] == pytest.approx(100 * np.mean(lie[r] < 0), abs=1e-3)
+        v = data["v"][r].astype(np.float64)
+        assert row["v_spread"] == pytest.approx((v.max() - v.min()) / np.median(v), rel=1e-5)
+        assert row["undecided_true"] == pytest.approx(100 * np.mean(~np.isfinite(lie[r]) | (lie[r] == 0)))
     assert data["surface_v_samples"].shape == (2, 6, 8)
     assert list(data["surface_method"]) == ["sac", "sacla:0.5"]
 
@@ -300,3 +303,23 @@ def test_cli_plot_on_the_evaluated_run(evaluated, tmp_path, capsys):
     assert "fig4_value_surface_sacla_0.5.png" in names
     for p in (tmp_path / "figs").iterdir():
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 2000
+
+
+def test_flatness_flags_a_constant_v_and_counts_undecided_points():
+    from sacla_jax.roa import FLAT_V_SPREAD, flatness
+
+    x = np.linspace(-2, 2, 101)
+    quadratic = x**2 + 1e-3
+    lie_quadratic = -0.1 * quadratic  # decreasing everywhere
+    out = flatness(quadratic, {"true": lie_quadratic})
+    assert out["v_spread"] == pytest.approx((4 + 1e-3 - 1e-3) / np.median(quadratic))
+    assert out["v_spread"] > FLAT_V_SPREAD and out["undecided_true"] == 0.0
+
+    constant = np.full(101, 1e-3, np.float32) + np.float32(1e-9) * np.arange(101, dtype=np.float32)
+    lie = np.zeros(101, np.float32)
+    lie[:10] = -1e-9
+    lie[10] = np.nan
+    out = flatness(constant, {"true": lie, "wm_mean": -np.ones(101)})
+    assert out["v_spread"] < FLAT_V_SPREAD
+    assert out["undecided_true"] == pytest.approx(100 * 91 / 101)  # 90 zeros and one NaN
+    assert out["undecided_wm_mean"] == 0.0

@@ -12,6 +12,10 @@
 # 10-minute limit) and joined afterwards with `sacla-jax merge`: the runs are the same.
 # The halves are one program (methods are data), so the XLA cache of the first comes back as
 # xla_cache.tar; saved as .xla_cache.tar (git-ignored) and carried, the second skips compiling.
+# Fixed costs on an H100 (session 8, 20 pendulum runs, TF32): about 47 s to compile the training
+# step, 35 s to compile the in-training evaluation at the first eval_every, and about 55 s for
+# `evaluate` with its own compile: keep EVAL_S at 80 or more (50 was too little; the run then
+# comes back without roa.json).
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
 source experiments/gpu/setup.sh

@@ -100,6 +100,21 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         for method in PAPER[env]:
             stats = roa["methods"].get(method, {})
             lines.append(f"| {method} | " + " | ".join(_cell(stats.get(f"{k}_goalbox")) for k in ESTIMATORS) + " |")
+    from sacla_jax.roa import REACH_TOL
+
+    for suffix, name in (("", "main"), ("_goalbox", "goal box")):
+        unreached = [row[f"unreached{suffix}"] for row in roa["runs"] if row.get(f"unreached{suffix}") is not None]
+        if unreached and max(unreached) >= 1.0:
+            failed = max(row.get(f"setup_failed{suffix}") or 0.0 for row in roa["runs"])
+            median = max(row.get(f"reach_error_median{suffix}") or 0.0 for row in roa["runs"])
+            lines += [
+                "",
+                f"On the {name} points the arm does not get where the grid asks: {min(unreached):.1f}-"
+                f"{max(unreached):.1f}% of them settle more than {REACH_TOL * 100:.0f} cm away (median distance up to {median:.2f} m), "
+                f"and up to {failed:.1f}% cannot be set up at all (the settle simulation diverges). The true "
+                "estimator is measured from where the arm really is; the WM estimators at the requested "
+                "observation, so the two do not look at the same states there.",
+            ]
     ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
     order_ours = sorted(ours, key=ours.get, reverse=True)
     order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)

@@ -126,6 +126,22 @@ def _finite_or_none(x):
     return x if math.isfinite(x) else None
 
 
+def _warn_unreached(rows: list[dict], sfx: str, name: str, log) -> None:
+    """One line when the simulator cannot put the arm at many test points (Fetch's +-2 m
+    box): there the true estimator measures other states than the WM estimators."""
+    from sacla_jax.roa import REACH_TOL
+
+    worst = max(rows, key=lambda row: row[f"unreached{sfx}"])
+    median = worst[f"reach_error_median{sfx}"]
+    if worst[f"unreached{sfx}"] >= 1.0:
+        log(
+            f"note: {name} points: in up to {worst[f'unreached{sfx}']:.1f}% of them the arm settles more than "
+            f"{REACH_TOL} m from the requested position (median {median if median is None else round(median, 2)} m) "
+            f"and {worst[f'setup_failed{sfx}']:.1f}% could not be set up at all (non-finite state); the true "
+            "estimator is measured from where the arm really is"
+        )
+
+
 def summarize(rows: list[dict], keys: list[str]) -> dict:
     """{method: {seeds, key: {mean, std}}} in the order methods first appear."""
     out = {}
@@ -223,7 +239,9 @@ def evaluate_run(
                 row[f"{name}{sfx}"] = _finite_or_none(res[name][r])
         if "reach_error" in res:
             for r, row in enumerate(rows):
-                row[f"reach_error_max{sfx}"] = float(np.max(res["reach_error"][r]))
+                reach = roa.reach_summary(res["reach_error"][r])
+                row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in reach.items()})
+            _warn_unreached(rows, sfx, suffix or "main", log)
         for r, row in enumerate(rows):
             flat = roa.flatness(res["v"][r], {e: res[f"lie_{e}"][r] for e in estimators})
             row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in flat.items()})

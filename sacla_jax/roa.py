@@ -99,6 +99,28 @@ def flatness(v, lies: dict) -> dict:
     return out
 
 
+REACH_TOL = 0.05  # m: a Fetch test point counts as reached when the arm settles this close
+
+
+def reach_summary(reach_error, tol: float = REACH_TOL) -> dict:
+    """Where the true estimator really starts (numpy, one run; reach_error = ||x0 - x||).
+
+    reach_error_median / reach_error_max over the points the simulator could set up;
+    unreached = % of points whose settled start is more than `tol` from the requested one
+    (the true LV is then measured at another state than the WM estimators'); setup_failed =
+    % of points whose start state is not finite (the settle simulation diverged).
+    """
+    err = np.asarray(reach_error, np.float64)
+    finite = np.isfinite(err)
+    ok = err[finite]
+    return {
+        "reach_error_median": float(np.median(ok)) if ok.size else float("nan"),
+        "reach_error_max": float(ok.max()) if ok.size else float("nan"),
+        "unreached": float(100.0 * np.mean(~finite | (err > tol))),
+        "setup_failed": float(100.0 * np.mean(~finite)),
+    }
+
+
 def roa_core(
     points,
     key,

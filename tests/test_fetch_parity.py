@@ -178,10 +178,21 @@ def test_reset_to_equilibrium_grid(env, fns):
     assert grid.shape == (125, 16)
     # a point of the grid: gripper 0.15 off in x, -0.075 in y, 0 in z
     obs = grid[4 * 25 + 1 * 5 + 2]
-    s = jax.jit(env.reset_to)(obs)
+    reset_to = jax.jit(env.reset_to)
+    s = reset_to(obs)
     err = np.abs(np.asarray(s.obs[6:9]) - np.asarray(obs[6:9])).max()
     print(f"reset_to grip_pos error {err:.2e} m")
     assert err < 5e-3
+    # 2 m below the goal (through the table and the floor): the arm cannot get there, and
+    # the ROA evaluation's reach summary counts the point as unreached.
+    far = np.asarray(obs).copy()
+    far[6:9] = goal + np.array([0.0, 0.0, -2.0], np.float32)
+    far[0:3] = far[6:9]
+    far_err = float(np.linalg.norm(np.asarray(reset_to(jnp.asarray(far)).obs) - far))
+    assert not far_err < 1.0, far_err  # > 1 m off, or not finite at all
+    from sacla_jax.roa import reach_summary
+
+    assert reach_summary([err, far_err])["unreached"] == 50.0
     np.testing.assert_allclose(np.asarray(s.info["goal"]), goal, atol=1e-6)
     assert np.abs(np.asarray(s.obs[11:16])).max() < 1e-3  # settled (velocities * dt)
     s2 = fns["step"](s, jnp.zeros(4))  # steps on from there

@@ -429,3 +429,21 @@ def test_paper_report_names_the_programs_of_a_merged_grid(tmp_path):
     text = report(tmp_path / "merged")
     assert "training reached step 300 of 300" in text and "8 runs in 2 programs" in text
     assert "one program" not in text
+
+
+def test_paper_report_says_where_the_arm_does_not_reach(tmp_path):
+    from experiments.paper import write_report
+
+    run = fake_run(tmp_path / "grid")
+    report = lambda: write_report("pendulum", run, tmp_path / "r.md", "cmd", "cpu")
+    assert "does not get where the grid asks" not in report()
+    roa_path = run / "roa.json"
+    roa = json.loads(roa_path.read_text())
+    for i, row in enumerate(roa["runs"]):
+        row.update(unreached=90.0 + i, setup_failed=1.2, reach_error_median=1.4 + 0.01 * i)
+    roa_path.write_text(json.dumps(roa))
+    text = report()
+    n = len(roa["runs"])
+    assert (f"On the main points the arm does not get where the grid asks: 90.0-{90.0 + n - 1:.1f}% of them "
+            f"settle more than 5 cm away (median distance up to {1.4 + 0.01 * (n - 1):.2f} m), and up to 1.2% "
+            "cannot be set up at all") in text

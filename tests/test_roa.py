@@ -323,3 +323,16 @@ def test_flatness_flags_a_constant_v_and_counts_undecided_points():
     assert out["v_spread"] < FLAT_V_SPREAD
     assert out["undecided_true"] == pytest.approx(100 * 91 / 101)  # 90 zeros and one NaN
     assert out["undecided_wm_mean"] == 0.0
+
+
+def test_reach_summary_counts_unreached_and_failed_setups():
+    from sacla_jax.roa import REACH_TOL, reach_summary
+
+    err = np.array([0.0, 0.01, REACH_TOL * 0.99, 0.5, 2.0, np.nan, np.inf, np.nan])
+    out = reach_summary(err)
+    assert out["setup_failed"] == pytest.approx(100 * 3 / 8)
+    assert out["unreached"] == pytest.approx(100 * 5 / 8)  # 0.5, 2.0 and the 3 failed setups
+    assert out["reach_error_max"] == 2.0
+    assert out["reach_error_median"] == pytest.approx(np.median([0.0, 0.01, REACH_TOL * 0.99, 0.5, 2.0]))
+    assert reach_summary(np.zeros(4)) == {"reach_error_median": 0.0, "reach_error_max": 0.0, "unreached": 0.0,
+                                          "setup_failed": 0.0}

@@ -15,7 +15,8 @@
 # Fixed costs on an H100 (session 8, 20 pendulum runs, TF32): about 47 s to compile the training
 # step, 35 s to compile the in-training evaluation at the first eval_every, and about 55 s for
 # `evaluate` with its own compile: keep EVAL_S at 80 or more (50 was too little; the run then
-# comes back without roa.json).
+# comes back without roa.json), or leave it unset and set TOTAL_S to the call's timeout less
+# about 15 s: the evaluation may then use all the time left.
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
 source experiments/gpu/setup.sh
@@ -29,7 +30,9 @@ R=/tmp/grid-$ENV
   timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --env "$ENV" \
     --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS" --out "$R" \
     --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS
-  timeout "${EVAL_S:-100}" python3 -m sacla_jax evaluate "$R"
+  # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S.
+  timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
+    python3 -m sacla_jax evaluate "$R"
 } > "$OUT/run.log" 2>&1
 for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"

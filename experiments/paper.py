@@ -107,10 +107,12 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         if unreached and max(unreached) >= 1.0:
             failed = max(row.get(f"setup_failed{suffix}") or 0.0 for row in roa["runs"])
             median = max(row.get(f"reach_error_median{suffix}") or 0.0 for row in roa["runs"])
+            low, high = f"{min(unreached):.1f}", f"{max(unreached):.1f}"
+            share = low if low == high else f"{low}-{high}"  # reset_to ignores the policy: usually one value
             lines += [
                 "",
-                f"On the {name} points the arm does not get where the grid asks: {min(unreached):.1f}-"
-                f"{max(unreached):.1f}% of them settle more than {REACH_TOL * 100:.0f} cm away (median distance up to {median:.2f} m), "
+                f"On the {name} points the arm does not get where the grid asks: {share}% of them settle "
+                f"more than {REACH_TOL * 100:.0f} cm away (median distance up to {median:.2f} m), "
                 f"and up to {failed:.1f}% cannot be set up at all (the settle simulation diverges). The true "
                 "estimator is measured from where the arm really is; the WM estimators at the requested "
                 "observation, so the two do not look at the same states there.",

@@ -447,3 +447,7 @@ def test_paper_report_says_where_the_arm_does_not_reach(tmp_path):
     assert (f"On the main points the arm does not get where the grid asks: 90.0-{90.0 + n - 1:.1f}% of them "
             f"settle more than 5 cm away (median distance up to {1.4 + 0.01 * (n - 1):.2f} m), and up to 1.2% "
             "cannot be set up at all") in text
+    for row in roa["runs"]:
+        row["unreached"] = 95.2
+    roa_path.write_text(json.dumps(roa))
+    assert "asks: 95.2% of them settle" in report()

@@ -1,0 +1,52 @@
+"""The GPU profile's trace reduction (experiments/gpu/profile.py) on a hand-made trace,
+and its HLO attribution on a real compiled program."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments.gpu.profile import device_kernels, hlo_instructions, kernel_kind, kernel_table
+
+
+def _trace():
+    meta = lambda pid, name: {"ph": "M", "pid": pid, "name": "process_name", "args": {"name": name}}
+    kernel = lambda pid, name, dur, hlo_op=None: {
+        "ph": "X", "pid": pid, "name": name, "dur": dur, "args": {"hlo_op": hlo_op} if hlo_op else {}
+    }
+    return [
+        meta(1, "/host:CPU"),
+        meta(7, "/device:GPU:0"),
+        kernel(1, "PjitFunction(run_chunk)", 5000.0),  # host event: not a kernel
+        kernel(7, "loop_select_fusion_4", 40.0, hlo_op="command_buffer_49"),  # named by kernel
+        kernel(7, "loop_select_fusion_4", 42.0, hlo_op="command_buffer_49"),
+        kernel(7, "sm90_xmma_gemm_f32f32_tf32f32", 10.0, hlo_op="gemm_fusion_dot_1"),  # named by op
+        kernel(7, "memcpy32_post", 2.0),
+    ]
+
+
+def test_kernel_table_sums_gpu_kernels_per_step_by_op():
+    kernels = device_kernels(_trace())
+    assert sorted(kernels) == sorted([
+        ("loop_select_fusion_4", 40.0), ("loop_select_fusion_4", 42.0),
+        ("gemm_fusion_dot_1", 10.0), ("memcpy32_post", 2.0),
+    ])
+    hlo = {"loop_select_fusion_4": ("f32[320,200000,4]", "jit(run_chunk)/while/body/scatter")}
+    table = kernel_table(kernels, steps=2, top=2, hlo=hlo)
+    assert table["kernel_us_per_step"] == pytest.approx(47.0)
+    assert table["kernels_per_step"] == 2.0
+    assert table["by_kind_us_per_step"] == {"other": 41.0, "matmul": 5.0, "copy": 1.0}
+    assert table["top"][0] == {
+        "op": "loop_select_fusion_4", "us_per_step": 41.0, "calls_per_step": 1.0,
+        "shape": "f32[320,200000,4]", "jax_op": "jit(run_chunk)/while/body/scatter",
+    }
+    assert table["top"][1]["op"] == "gemm_fusion_dot_1" and table["top"][1]["shape"] == ""
+    assert [kernel_kind(n) for n in ("wrapped_dot", "memset32", "input_reduce_fusion")] == ["matmul", "copy", "other"]
+
+
+def test_hlo_instructions_name_shapes_and_jax_ops_of_a_compiled_program():
+    x = jnp.ones((8, 3))
+    text = jax.jit(lambda a: jnp.tanh(a @ a.T) + 1.0).lower(x).compile().as_text()
+    instructions = hlo_instructions(text)
+    assert any(s == "f32[8,3]" for s, _ in instructions.values())  # the argument
+    results = [(s, op) for s, op in instructions.values() if s == "f32[8,8]"]
+    assert results and any("jit(<lambda>)" in op for _, op in results)

@@ -101,18 +101,22 @@ def cmd_train(args) -> int:
 
 
 MERGE_HELP = """Join the small result files of run directories trained as separate programs (the
-grid split by method over several device calls, or sweeps from several machines) into one
-run directory, which `sacla-jax plot` and `python -m experiments.paper --report-only` read
-exactly as a single one. A run's PRNG key depends only on its seed, so the runs are the
-same as in one program. Every config field but `methods` must agree, no (method, seed) may
-be in two inputs, and evaluated inputs must share the evaluation settings and test points.
-Joined: config.json (methods in input order), runs.json and metrics.jsonl (run indices
-renumbered), roa.json (methods re-summarized over seeds), roa_points.npz, summary.json
-(wall times summed; only when every input has one); merged_from.json records the inputs.
-Checkpoints are NOT merged (too large): evaluate, resume or export the inputs, not OUT.
+grid split by method or by seed over several device calls or sessions, or sweeps from
+several machines) into one run directory, which `sacla-jax plot` and `python -m
+experiments.paper --report-only` read exactly as a single one. A run's PRNG key depends
+only on its seed, so the runs are the same as in one program. Every config field but
+`methods`, `seeds` and `seed_offset` must agree; together the inputs must hold every
+method with every seed of one contiguous range, no (method, seed) twice; evaluated inputs
+must share the evaluation settings and test points. Joined: config.json (methods in the
+order the inputs first name them, the union of the seeds), runs.json, metrics.jsonl,
+roa.json and roa_points.npz with every run at its index in that grid (method means
+re-summarized over the seeds; each method's value surface from its first run),
+summary.json (wall times summed; only when every input has one); merged_from.json records
+the inputs. Checkpoints are NOT merged (too large): evaluate, resume or export the inputs.
 """
 MERGE_EXAMPLES = """examples:
   sacla-jax merge runs/paper runs/paper-sac_sacla0.5 runs/paper-sacla1_polyc0.5
+  sacla-jax merge runs/fetch5 runs/fetch_seeds01 runs/fetch_seeds234   # --seeds 2, then --seeds 3 --seed-offset 2
   sacla-jax plot runs/paper
   python -m experiments.paper --env pendulum --report-only runs/paper
 """

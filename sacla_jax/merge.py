@@ -1,13 +1,16 @@
 """`sacla-jax merge OUT RUN1 RUN2 ...`: join run directories trained as separate programs.
 
-The paper's grid is split by method over several device calls (one call may run 10 minutes),
-and sweeps are trained on different machines. A run's PRNG key depends only on its seed
-(trainer.run_keys), so the parts hold the very runs one program would have trained; joining
-their small result files gives a run directory that `sacla-jax plot` and `python -m
-experiments.paper --report-only` read exactly as one. Only `methods` may differ between the
-parts; the runs are joined method-major, in the order the parts are given, so the merged
-config.json's runs() is the merged runs.json. Checkpoints are not merged (too large): the
-merged directory cannot be evaluated again, resumed or exported; its parts can.
+The paper's grid is split by method or by seed over several device calls (one call may run
+10 minutes) or sessions, and sweeps are trained on different machines. A run's PRNG key
+depends only on its seed (trainer.run_keys), so the parts hold the very runs one program
+would have trained; joining their small result files gives a run directory that `sacla-jax
+plot` and `python -m experiments.paper --report-only` read exactly as one. Only `methods`,
+`seeds` and `seed_offset` may differ between the parts, and together they must make a full
+grid: every method (in the order the parts first name them) with every seed of one
+contiguous range, each run in exactly one part. The merged config.json is that grid and
+each run takes its index in the grid's runs(), so the merged files are the one program's.
+Checkpoints are not merged (too large): the merged directory cannot be evaluated again,
+resumed or exported; its parts can.
 """
 
 from __future__ import annotations
@@ -77,48 +80,66 @@ def read_part(path: Path) -> Part:
 
 
 def merge_config(parts: list[Part]) -> dict:
-    """The first part's config.json with the methods of every part, in order."""
+    """The first part's config.json with every part's methods (in first-named order) and the
+    union of their seeds, which must be one contiguous range."""
     first = parts[0]
     mine = first.config.to_dict()
-    names = ["env"] + [f.name for f in dataclasses.fields(Config) if f.name not in ("env", "methods")]
+    free = ("env", "methods", "seeds", "seed_offset")
+    names = ["env"] + [f.name for f in dataclasses.fields(Config) if f.name not in free]
     for part in parts[1:]:
         theirs = part.config.to_dict()
         for name in names:
             if mine[name] != theirs[name]:
                 why = ("runs of different envs cannot be joined" if name == "env" else
-                       "only methods may differ between merged runs, so that the merged config's runs() "
-                       "are the joined runs")
+                       "only methods and seeds may differ between merged runs, so that the merged config's "
+                       "runs() are the joined runs")
                 raise ConfigError(f"{name}: {first.path} has {mine[name]!r}, {part.path} has {theirs[name]!r}; {why}")
+    seeds = sorted({s for p in parts for s in range(p.config.seed_offset, p.config.seed_offset + p.config.seeds)})
+    if seeds != list(range(seeds[0], seeds[-1] + 1)):
+        ranges = ", ".join(f"{p.path} {p.config.seed_offset}-{p.config.seed_offset + p.config.seeds - 1}"
+                           for p in parts)
+        raise ConfigError(f"seeds: the parts' seeds are not one contiguous range ({ranges}), "
+                          "which the merged config's seed_offset and seeds must name")
     merged = dict(first.raw_config)
-    merged["methods"] = [m for part in parts for m in part.raw_config["methods"]]
+    merged["methods"] = list(dict.fromkeys(m for part in parts for m in part.raw_config["methods"]))
+    merged["seeds"], merged["seed_offset"] = len(seeds), seeds[0]
     return merged
 
 
-def run_offsets(parts: list[Part]) -> list[int]:
-    """Index of each part's first run in the merged directory."""
-    return list(np.cumsum([0] + [len(p.runs) for p in parts[:-1]]).tolist())
+def _run_key(row: dict) -> str:
+    """What names a run apart from its index: method, beta, seed and any sweep values."""
+    return json.dumps({k: v for k, v in row.items() if k != "run"}, sort_keys=True)
 
 
 def merge_runs(parts: list[Part], merged_config: dict) -> list[dict]:
-    """runs.json rows of every part, re-indexed 0..N-1; refuses a run held twice."""
-    seen: dict[tuple, Path] = {}
-    rows = []
-    for part, offset in zip(parts, run_offsets(parts), strict=True):
+    """runs.json of the merged grid; refuses a run held twice, or a run of the grid that no
+    part holds."""
+    seen: dict[str, Path] = {}
+    for part in parts:
         if part.runs != part.config.runs():
             raise ConfigError(f"runs.json: {part.path}: the rows do not match its config.json's runs()")
         for row in part.runs:
-            key = (row["method"], row["seed"])
+            key = _run_key(row)
             if key in seen:
                 raise ConfigError(
-                    f"runs: method {key[0]!r} seed {key[1]} is in both {seen[key]} and {part.path}; "
+                    f"runs: method {row['method']!r} seed {row['seed']} is in both {seen[key]} and {part.path}; "
                     "a run may be merged once"
                 )
             seen[key] = part.path
-            rows.append({**row, "run": row["run"] + offset})
-    # Cannot fail once only methods differ; guards the promise that config and runs agree.
-    if Config.from_dict(merged_config).runs() != rows:
-        raise ConfigError("runs: the joined runs are not the merged config's runs() (seeds or sweep differ?)")
+    rows = Config.from_dict(merged_config).runs()
+    for row in rows:
+        if _run_key(row) not in seen:
+            raise ConfigError(
+                f"runs: method {row['method']!r} seed {row['seed']} is in no input; the merged grid needs every "
+                "method with every seed (train the missing runs, or merge fewer parts)"
+            )
     return rows
+
+
+def run_maps(parts: list[Part], merged_runs: list[dict]) -> list[list[int]]:
+    """Per part, the merged index of each of its runs, in its runs.json order."""
+    index = {_run_key(row): row["run"] for row in merged_runs}
+    return [[index[_run_key(row)] for row in part.runs] for part in parts]
 
 
 def _check_row(part: Part, row: dict, where: str) -> None:
@@ -134,14 +155,14 @@ def _check_row(part: Part, row: dict, where: str) -> None:
         )
 
 
-def merge_metrics(parts: list[Part]) -> list[dict]:
+def merge_metrics(parts: list[Part], maps: list[list[int]]) -> list[dict]:
     """metrics.jsonl rows with the merged run index, sorted by (step, run) as one program logs them."""
     last = {}
     rows = []
-    for part, offset in zip(parts, run_offsets(parts), strict=True):
+    for part, index in zip(parts, maps, strict=True):
         for row in part.metrics:
             _check_row(part, row, "metrics.jsonl")
-            rows.append({**row, "run": row["run"] + offset})  # same key order: lines stay identical
+            rows.append({**row, "run": index[row["run"]]})  # same key order: lines stay identical
         last[part.path] = max((r["step"] for r in part.metrics), default=0)
     # Parts that stopped at different steps would give curves that end at different steps.
     if len(set(last.values())) > 1:
@@ -153,7 +174,7 @@ def merge_metrics(parts: list[Part]) -> list[dict]:
     return rows
 
 
-def merge_roa(parts: list[Part], out: Path) -> dict:
+def merge_roa(parts: list[Part], maps: list[list[int]], out: Path) -> dict:
     """roa.json: the evaluation settings (checked equal), every run's row, methods re-summarized."""
     first = parts[0].roa
     for part in parts[1:]:
@@ -164,18 +185,17 @@ def merge_roa(parts: list[Part], out: Path) -> dict:
                     f"{part.roa.get(name)!r}; evaluate every part with the same settings"
                 )
     rows = []
-    for part, offset in zip(parts, run_offsets(parts), strict=True):
+    for part, index in zip(parts, maps, strict=True):
         if [r.get("run") for r in part.roa["runs"]] != list(range(len(part.runs))):
             raise ConfigError(f"roa.json runs: {part.path}: the rows are not the runs of its runs.json")
         for row in part.roa["runs"]:
             _check_row(part, row, "roa.json runs")
-            rows.append({**row, "run": row["run"] + offset})
+            rows.append({**row, "run": index[row["run"]]})
+    rows.sort(key=lambda r: r["run"])
     return {**first, "run_dir": str(out), "runs": rows, "methods": summarize(rows, summary_keys(rows))}
 
 
-def merge_points(parts: list[Part]) -> dict[str, np.ndarray]:
-    """roa_points.npz: points* kept once (checked equal), per-run arrays joined, surface_*
-    joined with surface_run moved to the merged run index."""
+def _check_points_alike(parts: list[Part]) -> None:
     first = parts[0].points
     for part in parts[1:]:
         if set(part.points) != set(first):
@@ -185,35 +205,61 @@ def merge_points(parts: list[Part]) -> dict[str, np.ndarray]:
                 f"roa_points.npz {name}: in {have.path} but not in {lack.path}; "
                 "evaluate every part with the same settings (--no-surface, --box, --estimators)"
             )
+        for name in (n for n in first if npz_kind(n) == "points"):
+            a, b = first[name], part.points[name]
+            if a.shape != b.shape or a.dtype != b.dtype or not np.array_equal(a, b):
+                raise ConfigError(
+                    f"roa_points.npz {name}: the test points of {parts[0].path} and {part.path} differ; "
+                    "evaluate every part on the same points (--points, --box)"
+                )
+
+
+def _leading(part: Part, name: str, rows: int, what: str) -> np.ndarray:
+    arr = part.points[name]
+    if arr.ndim == 0 or arr.shape[0] != rows:
+        raise ConfigError(
+            f"roa_points.npz {name}: {part.path}: leading axis {arr.shape[:1]}, expected {rows} ({what})"
+        )
+    return arr
+
+
+def merge_points(parts: list[Part], maps: list[list[int]], merged_runs: list[dict]) -> dict[str, np.ndarray]:
+    """roa_points.npz: points* kept once (checked equal); per-run arrays placed at the merged
+    run index; surface_* (one row per method, from its first run) kept for the runs that are
+    their method's first run in the merged grid, surface_run moved to the merged index."""
+    _check_points_alike(parts)
+    first_of_method = {}
+    for row in merged_runs:
+        first_of_method.setdefault(row["method"], row["run"])
+    surface_keep = []  # (merged run, part, row in the part's surface arrays)
+    for part, index in zip(parts, maps, strict=True):
+        if "surface_run" in part.points:
+            local = _leading(part, "surface_run", len(part.points["surface_run"]), "surface runs")
+            surface_keep += [(index[int(r)], part, i) for i, r in enumerate(local)
+                             if index[int(r)] in first_of_method.values()]
+    surface_keep.sort(key=lambda item: item[0])
     out = {}
-    offsets = run_offsets(parts)
-    for name in first:
+    for name in parts[0].points:
         kind = npz_kind(name)
         if kind == "points":
-            for part in parts[1:]:
-                a, b = first[name], part.points[name]
-                if a.shape != b.shape or a.dtype != b.dtype or not np.array_equal(a, b):
-                    raise ConfigError(
-                        f"roa_points.npz {name}: the test points of {parts[0].path} and {part.path} differ; "
-                        "evaluate every part on the same points (--points, --box)"
-                    )
-            out[name] = first[name]
-            continue
-        pieces = []
-        for part, offset in zip(parts, offsets, strict=True):
-            arr = part.points[name]
-            rows = len(part.runs) if kind == "run" else len(part.points["surface_run"])
-            if arr.ndim == 0 or arr.shape[0] != rows:
-                raise ConfigError(
-                    f"roa_points.npz {name}: {part.path}: leading axis {arr.shape[:1]}, expected {rows} "
-                    f"({'runs' if kind == 'run' else 'surface runs'})"
-                )
-            pieces.append(arr + offset if name == "surface_run" else arr)
-        out[name] = np.concatenate(pieces)
+            out[name] = parts[0].points[name]
+        elif kind == "run":
+            pieces = [_leading(part, name, len(part.runs), "runs") for part in parts]
+            merged = np.empty((len(merged_runs), *pieces[0].shape[1:]), pieces[0].dtype)
+            for arr, index in zip(pieces, maps, strict=True):
+                merged[index] = arr
+            out[name] = merged
+        elif name == "surface_run":
+            out[name] = np.array([run for run, _, _ in surface_keep], parts[0].points[name].dtype)
+        else:
+            for part in parts:
+                _leading(part, name, len(part.points["surface_run"]), "surface runs")
+            rows = [part.points[name][i] for _, part, i in surface_keep]
+            out[name] = np.stack(rows) if rows else parts[0].points[name][:0]
     return out
 
 
-def merge_summary(parts: list[Part]) -> dict | None:
+def merge_summary(parts: list[Part], maps: list[list[int]]) -> dict | None:
     """summary.json when every part finished: wall times summed, per-run rows re-indexed, the
     parts' own summaries kept. None otherwise (experiments.paper then reports the step reached)."""
     if any(p.summary is None for p in parts):
@@ -221,8 +267,9 @@ def merge_summary(parts: list[Part]) -> dict | None:
     steps = {p.summary.get("steps") for p in parts}
     if len(steps) > 1:
         raise ConfigError(f"summary.json steps: the parts finished at different steps {sorted(steps)}")
-    pairs = list(zip(parts, run_offsets(parts), strict=True))
-    joined = lambda key: [{**r, "run": r["run"] + off} for p, off in pairs for r in p.summary.get(key, [])]
+    pairs = list(zip(parts, maps, strict=True))
+    joined = lambda key: sorted(({**r, "run": index[r["run"]]} for p, index in pairs for r in p.summary.get(key, [])),
+                                key=lambda r: r["run"])
     return {
         "steps": steps.pop(),
         "runs": sum(len(p.runs) for p in parts),
@@ -268,22 +315,24 @@ def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
 
     # Everything is joined (and checked) in memory before anything is written.
     config = merge_config(parts)
-    files = {"config.json": config, "runs.json": merge_runs(parts, config)}
+    runs = merge_runs(parts, config)
+    maps = run_maps(parts, runs)
+    files = {"config.json": config, "runs.json": runs}
     if parts[0].metrics is not None:
-        files["metrics.jsonl"] = "".join(json.dumps(r) + "\n" for r in merge_metrics(parts))
+        files["metrics.jsonl"] = "".join(json.dumps(r) + "\n" for r in merge_metrics(parts, maps))
     if parts[0].roa is not None:
-        files["roa.json"] = merge_roa(parts, out)
+        files["roa.json"] = merge_roa(parts, maps, out)
     if parts[0].points is not None:
-        files["roa_points.npz"] = merge_points(parts)
-    summary = merge_summary(parts)
+        files["roa_points.npz"] = merge_points(parts, maps, runs)
+    summary = merge_summary(parts, maps)
     if summary is not None:
         files["summary.json"] = summary
-    offsets = run_offsets(parts)
     files[MERGED_FROM] = {
         "inputs": [
-            {"path": str(p.path.resolve()), "methods": list(p.raw_config["methods"]), "runs": len(p.runs),
-             "first_run": off, "finished": p.summary is not None}
-            for p, off in zip(parts, offsets, strict=True)
+            {"path": str(p.path.resolve()), "methods": list(p.raw_config["methods"]),
+             "seeds": [p.config.seed_offset + s for s in range(p.config.seeds)], "runs": len(p.runs),
+             "merged_runs": index, "finished": p.summary is not None}
+            for p, index in zip(parts, maps, strict=True)
         ],
         "files": sorted(files) + [MERGED_FROM],
         "checkpoints": "not merged (too large): evaluate, resume or export the inputs",
@@ -321,7 +370,7 @@ def describe(info: dict) -> str:
     """A few lines: runs per method and where they came from, the files written."""
     lines = [f"merged {len(info['parts'])} run directories into {info['out']}: {len(info['runs'])} runs"]
     for part in info["parts"]:
-        mine = info["runs"][part["first_run"] : part["first_run"] + part["runs"]]
+        mine = [info["runs"][i] for i in part["merged_runs"]]
         for method in dict.fromkeys(r["method"] for r in mine):
             seeds = [r["seed"] for r in mine if r["method"] == method]
             lines.append(f"  {method:<14} {len(seeds)} run(s), seeds {', '.join(map(str, seeds))}  from {part['path']}")

@@ -231,8 +231,9 @@ def test_summary_only_when_every_part_finished_and_provenance(tmp_path, capsys):
     out = tmp_path / "out"
     assert not (out / "summary.json").exists() and not (out / "checkpoints").exists()
     prov = json.loads((out / "merged_from.json").read_text())
-    assert [(i["path"], i["methods"], i["first_run"]) for i in prov["inputs"]] == [
-        (str(a.resolve()), list(METHODS[:2]), 0), (str(b.resolve()), list(METHODS[2:]), 4)]
+    assert [(i["path"], i["methods"], i["seeds"], i["merged_runs"]) for i in prov["inputs"]] == [
+        (str(a.resolve()), list(METHODS[:2]), [0, 1], [0, 1, 2, 3]),
+        (str(b.resolve()), list(METHODS[2:]), [0, 1], [4, 5, 6, 7])]
     assert "summary.json" not in prov["files"] and "roa.json" in prov["files"]
 
 
@@ -246,8 +247,7 @@ def test_merge_without_evaluation_joins_config_runs_and_metrics(tmp_path):
 
 @pytest.mark.parametrize(
     "field, value",
-    [("env", "fetch_reach"), ("nlf_lr", 1e-3), ("total_steps", 400), ("seeds", 3), ("seed_offset", 5),
-     ("sweep", (("nlf_lr", (1e-4, 1e-3)),))],
+    [("env", "fetch_reach"), ("nlf_lr", 1e-3), ("total_steps", 400), ("sweep", (("nlf_lr", (1e-4, 1e-3)),))],
 )
 def test_refuses_a_config_field_that_differs(tmp_path, field, value):
     a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
@@ -258,6 +258,39 @@ def test_refuses_a_config_field_that_differs(tmp_path, field, value):
     assert msg.startswith(f"{field}:") and str(a) in msg and str(b) in msg
     mine = json.loads((a / "config.json").read_text())[field]
     assert repr(tuple(mine) if isinstance(mine, list) else mine) in msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_seed_split_parts_equal_the_one_program_directory(tmp_path):
+    """Parts split by seed (and by method and seed at once), given in any order, join into
+    the one program's files: runs placed by their index in the merged grid, and only each
+    method's first run keeps its value-surface episode."""
+    original = fake_run(tmp_path / "grid", seeds=5)
+    low = fake_run(tmp_path / "low", seeds=2)
+    high = fake_run(tmp_path / "high", seeds=3, seed_offset=2)
+    merge_dirs(tmp_path / "merged", [high, low])
+    assert_same_dirs(tmp_path / "merged", original)
+    assert read_npz(high / "roa_points.npz")["surface_run"].size == 4  # its seed-2 surfaces are dropped
+    summary = json.loads((tmp_path / "merged" / "summary.json").read_text())
+    assert summary["final"] == json.loads((original / "summary.json").read_text())["final"]
+
+    first = fake_run(tmp_path / "first", METHODS[:2], seeds=5)
+    rest_low = fake_run(tmp_path / "rest_low", METHODS[2:], seeds=2)
+    rest_high = fake_run(tmp_path / "rest_high", METHODS[2:], seeds=3, seed_offset=2)
+    merge_dirs(tmp_path / "mixed", [first, rest_high, rest_low])
+    assert_same_dirs(tmp_path / "mixed", original)
+
+
+def test_refuses_seeds_with_a_gap_or_a_grid_with_a_missing_run(tmp_path):
+    a = fake_run(tmp_path / "a", seeds=2, evaluated=False, metrics=False)
+    gap = fake_run(tmp_path / "gap", seeds=2, seed_offset=3, evaluated=False, metrics=False)
+    gap_msg = r"^seeds: the parts' seeds are not one contiguous range \(.*a 0-1, .*gap 3-4\)"
+    with pytest.raises(ConfigError, match=gap_msg):
+        merge_dirs(tmp_path / "out", [a, gap])
+    half = fake_run(tmp_path / "half", METHODS[:2], seeds=2, evaluated=False, metrics=False)
+    more = fake_run(tmp_path / "more", METHODS[2:], seeds=3, evaluated=False, metrics=False)
+    with pytest.raises(ConfigError, match=r"^runs: method 'sac' seed 2 is in no input"):
+        merge_dirs(tmp_path / "out", [half, more])
     assert not (tmp_path / "out").exists()
 
 

@@ -245,7 +245,8 @@ def merge_points(parts: list[Part], maps: list[list[int]], merged_runs: list[dic
             out[name] = parts[0].points[name]
         elif kind == "run":
             pieces = [_leading(part, name, len(part.runs), "runs") for part in parts]
-            merged = np.empty((len(merged_runs), *pieces[0].shape[1:]), pieces[0].dtype)
+            # result_type: the widest of the parts' dtypes (string lengths differ by method)
+            merged = np.empty((len(merged_runs), *pieces[0].shape[1:]), np.result_type(*pieces))
             for arr, index in zip(pieces, maps, strict=True):
                 merged[index] = arr
             out[name] = merged

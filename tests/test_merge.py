@@ -281,6 +281,15 @@ def test_seed_split_parts_equal_the_one_program_directory(tmp_path):
     assert_same_dirs(tmp_path / "mixed", original)
 
 
+def test_method_names_are_not_cut_to_the_first_parts_string_width(tmp_path):
+    a = fake_run(tmp_path / "a", ("sac",), seeds=2)  # run_method is <U3 here
+    b = fake_run(tmp_path / "b", ("polyc:0.5",), seeds=2)
+    merge_dirs(tmp_path / "out", [a, b])
+    npz = read_npz(tmp_path / "out" / "roa_points.npz")
+    assert npz["run_method"].tolist() == ["sac", "sac", "polyc:0.5", "polyc:0.5"]
+    assert npz["surface_method"].tolist() == ["sac", "polyc:0.5"]
+
+
 def test_refuses_seeds_with_a_gap_or_a_grid_with_a_missing_run(tmp_path):
     a = fake_run(tmp_path / "a", seeds=2, evaluated=False, metrics=False)
     gap = fake_run(tmp_path / "gap", seeds=2, seed_offset=3, evaluated=False, metrics=False)

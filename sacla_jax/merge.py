@@ -8,7 +8,8 @@ plot` and `python -m experiments.paper --report-only` read exactly as one. Only 
 `seeds` and `seed_offset` may differ between the parts, and together they must make a full
 grid: every method (in the order the parts first name them) with every seed of one
 contiguous range, each run in exactly one part. The merged config.json is that grid and
-each run takes its index in the grid's runs(), so the merged files are the one program's.
+each run takes its index in the grid's runs(), so the merged files are laid out as one
+program's.
 One difference stays: the ROA evaluation (in training and `evaluate`) draws its WM samples
 from one key split over a program's runs, so a run's WM-sample ROA depends on its index in
 its own program (and the in-training one on that program's seed_offset). It is the same

@@ -205,6 +205,10 @@ def evaluate_run(
     env, nets = trainer.env.unwrapped, trainer.nets
     params = state.runs.learner.params
     runs = config.runs()
+    # WM draws keyed by each run's seed (roa.run_eval_keys): a run gets the same numbers
+    # whichever runs its program held, so merged parts equal the one program.
+    seeds = [row["seed"] for row in runs]
+    num_params = jax.tree_util.tree_leaves(params)[0].shape[0]
     num_samples = config.lie_samples if num_samples is None else num_samples
     key = jax.random.PRNGKey(seed)
     sets = roa.default_point_sets(config.env, env, box, points_per_axis)
@@ -220,7 +224,8 @@ def evaluate_run(
     point_sets = {}
     for i, (suffix, (half, pts)) in enumerate({**sets, **figure_sets}.items()):
         fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
-        res = jax.device_get(fn(params, jax.random.fold_in(key, i)))
+        keys = roa.run_eval_keys(jax.random.fold_in(key, i), seeds, num_params)
+        res = jax.device_get(fn(params, keys))
         sfx = f"_{suffix}" if suffix else ""
         arrays[f"{POINTS_PREFIX}{sfx}"] = np.asarray(pts)
         for name, val in res.items():
@@ -260,7 +265,7 @@ def evaluate_run(
         steps = surface_steps or min(int(getattr(env, "max_episode_steps", 100)), 100)
         surf = roa.make_value_surface(env, nets, num_samples=surface_samples, steps=steps)
         sub = jax.tree_util.tree_map(lambda x: x[idx], params)
-        keys = jax.random.split(jax.random.fold_in(key, 1000), len(idx))
+        keys = roa.run_eval_keys(jax.random.fold_in(key, 1000), [seeds[r] for r in idx], len(idx))
         out = jax.device_get(jax.jit(jax.vmap(surf))(sub, keys))
         for name, val in out.items():
             arrays[f"{SURFACE_PREFIX}{name}"] = np.asarray(val)

@@ -319,13 +319,23 @@ def make_roa_evaluator(
     return evaluate
 
 
+def run_eval_keys(key, seeds: Sequence[int], num_runs: int) -> jax.Array:
+    """One evaluation key per run, from `key` and the run's seed alone, so a run's WM draws
+    do not depend on the runs evaluated beside it: a grid split over programs (`sacla-jax
+    merge`) gets the numbers of the one program, and the methods of a seed share their
+    draws. Runs beyond len(seeds) (the mesh's padding) repeat the last seed; their results
+    are never written."""
+    seeds = list(seeds) + [seeds[-1]] * (num_runs - len(seeds))
+    return jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.asarray(seeds, jnp.uint32))
+
+
 def make_batched_evaluator(env_name_or_env, nets, points, scalars_only=False, **kwargs):
-    """jit(f(params_batched, key)): the evaluator vmapped over the leading runs axis."""
+    """jit(f(params_batched, keys)): the evaluator vmapped over the leading runs axis, one
+    key per run (`run_eval_keys`)."""
     evaluate = make_roa_evaluator(env_name_or_env, nets, points, **kwargs)
 
-    def batched(params, key):
-        num_runs = jax.tree_util.tree_leaves(params)[0].shape[0]
-        out = jax.vmap(evaluate)(params, jax.random.split(key, num_runs))
+    def batched(params, keys):
+        out = jax.vmap(evaluate)(params, keys)
         if scalars_only:
             out = {k: out[k] for k in scalar_keys(out) if not k.startswith("level_")}
         return out
@@ -339,7 +349,8 @@ def make_training_eval(config, env, nets, estimators: Sequence[str] = ESTIMATORS
     Keys: roa_wm_sample, roa_wm_mean, roa_true, sublevel_wm_sample, sublevel_wm_mean,
     sublevel_true (all in %), on the env's default grid; for Fetch also the same with the
     suffix _goalbox (the +-0.15 goal box). K = config.lie_samples unless given. Jitted
-    once; call it between chunks with state.runs.learner.params.
+    once; call it between chunks with state.runs.learner.params. Point set i of run r draws
+    from fold_in(fold_in(key, i), seed of r), as `sacla-jax evaluate` does.
     """
     env = _env(env)
     name = config.env
@@ -352,10 +363,13 @@ def make_training_eval(config, env, nets, estimators: Sequence[str] = ESTIMATORS
         for suffix, (_, pts) in sets.items()
     }
 
+    seeds = [row["seed"] for row in config.runs()]
+
     def training_eval(params_batched, key):
+        num_runs = jax.tree_util.tree_leaves(params_batched)[0].shape[0]
         out = {}
         for i, (suffix, fn) in enumerate(fns.items()):
-            res = fn(params_batched, jax.random.fold_in(key, i))
+            res = fn(params_batched, run_eval_keys(jax.random.fold_in(key, i), seeds, num_runs))
             out.update({(f"{k}_{suffix}" if suffix else k): val for k, val in res.items()})
         return out
 

@@ -127,7 +127,9 @@ def _make_eval(config: Config, trainer):
     fn = make_training_eval(config, trainer.env.unwrapped, trainer.nets, config.eval_estimators)
 
     def evaluate(state, step: int) -> list[dict]:
-        key = jax.random.fold_in(jax.random.PRNGKey(config.seed_offset), step)
+        # not from seed_offset: each run's draws depend on its seed and the step only
+        # (roa.run_eval_keys), so runs trained in separate programs evaluate as in one
+        key = jax.random.fold_in(jax.random.PRNGKey(0), step)
         host = jax.device_get(fn(state.runs.learner.params, key))
         return [{k: float(v[r]) for k, v in host.items()} for r in range(config.num_runs)]
 

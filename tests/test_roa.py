@@ -234,7 +234,26 @@ def test_training_eval_matches_the_cli(evaluated):
         # deterministic estimator: the same numbers as the CLI on the same grid
         assert float(out["roa_wm_mean"][r]) == pytest.approx(row["roa_wm_mean"], abs=1e-3)
         assert float(out["sublevel_wm_mean"][r]) == pytest.approx(row["sublevel_wm_mean"], abs=1e-3)
-        assert 0.0 <= float(out["roa_wm_sample"][r]) <= 100.0
+        # and the WM-sample draws are keyed the same way (by the key and the run's seed)
+        assert float(out["roa_wm_sample"][r]) == pytest.approx(row["roa_wm_sample"], abs=1e-3)
+
+
+def test_a_runs_wm_draws_depend_on_its_seed_not_on_the_runs_beside_it(evaluated):
+    # Run 3 (sacla:0.5, seed 1) evaluated alone, as a program of seed 1 only would (e.g. a
+    # part of a merged grid), gets the per-point WM-sample Lie derivatives of the 4-run
+    # evaluation; another seed's key gives other draws.
+    from sacla_jax.export import load_run_state
+
+    _, trainer, state, _ = load_run_state(evaluated)
+    data = np.load(evaluated / "roa_points.npz")
+    alone = jax.tree_util.tree_map(lambda x: x[3:4], state.runs.learner.params)
+    fn = roa.make_batched_evaluator(trainer.env, trainer.nets, data["points"], estimators=("wm_sample",))
+    key = jax.random.fold_in(jax.random.PRNGKey(0), 0)  # the CLI's key of the main point set
+    lie = np.asarray(fn(alone, roa.run_eval_keys(key, [1], 1))["lie_wm_sample"][0])
+    np.testing.assert_allclose(lie, data["lie_wm_sample"][3], rtol=1e-5, atol=1e-7)
+    other = np.asarray(fn(alone, roa.run_eval_keys(key, [0], 1))["lie_wm_sample"][0])
+    assert np.abs(other - lie).max() > 1e-4
+    assert roa.run_eval_keys(key, [0, 1], 4).shape == (4, 2)  # padding runs repeat the last seed
 
 
 def test_true_estimator_against_c_mujoco(evaluated, pendulum):

@@ -10,11 +10,10 @@ grid: every method (in the order the parts first name them) with every seed of o
 contiguous range, each run in exactly one part. The merged config.json is that grid and
 each run takes its index in the grid's runs(), so the merged files are laid out as one
 program's.
-One difference stays: the ROA evaluation (in training and `evaluate`) draws its WM samples
-from one key split over a program's runs, so a run's WM-sample ROA depends on its index in
-its own program (and the in-training one on that program's seed_offset). It is the same
-estimate, with other sampling noise. Checkpoints are not merged (too large): the merged
-directory cannot be evaluated again, resumed or exported; its parts can.
+The ROA evaluation (in training and `evaluate`) keys each run's WM draws by its seed
+(roa.run_eval_keys), so a part evaluates its runs as the one program would. Checkpoints
+are not merged (too large): the merged directory cannot be evaluated again, resumed or
+exported; its parts can.
 """
 
 from __future__ import annotations

@@ -63,18 +63,24 @@ def device_kernels(events: list[dict]) -> list[tuple[str, float]]:
     return out
 
 
-HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = (\S+?)(?:\{[^}]*\})? [\w-]+\(")
+# A result shape is one array type (layout braces dropped) or a tuple of them.
+HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = (\([^=]*?\)|\S+?)(?:\{[^}]*\})? [\w-]+\(")
 HLO_OP_NAME = re.compile(r'op_name="([^"]*)"')
+HLO_LAYOUT = re.compile(r"\{[^}]*\}")
 
 
 def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
-    """Instruction name -> (result shape, JAX op_name metadata) of an HLO module's text."""
+    """Instruction name -> (result shape, JAX op_name metadata) of an HLO module's text.
+    Every name is also keyed with its dots as underscores, the way the GPU trace names a
+    fusion's kernel (instruction loop_select_fusion.4 runs as kernel loop_select_fusion_4)."""
     out = {}
     for line in hlo_text.splitlines():
         match = HLO_INSTRUCTION.match(line)
         if match:
             op_name = HLO_OP_NAME.search(line)
-            out[match.group(1)] = (match.group(2), op_name.group(1) if op_name else "")
+            entry = (HLO_LAYOUT.sub("", match.group(2)), op_name.group(1) if op_name else "")
+            out[match.group(1)] = entry
+            out.setdefault(match.group(1).replace(".", "_"), entry)
     return out
 
 

@@ -50,3 +50,22 @@ def test_hlo_instructions_name_shapes_and_jax_ops_of_a_compiled_program():
     assert any(s == "f32[8,3]" for s, _ in instructions.values())  # the argument
     results = [(s, op) for s, op in instructions.values() if s == "f32[8,8]"]
     assert results and any("jit(<lambda>)" in op for _, op in results)
+
+
+def test_trace_kernel_names_find_their_instruction_and_tuple_shapes():
+    # Two lines as the GPU compiler prints them (session 10, H100): the trace calls the
+    # first one's kernel loop_select_fusion_4, and its result is a tuple.
+    text = (
+        "  %loop_select_fusion.4 = (f32[320,2,256,256]{3,2,1,0}, f32[320,2,256,256]{3,2,1,0}) "
+        "fusion(%a, %b), kind=kLoop, calls=%fused_select.4, "
+        'metadata={op_name="jit(run_chunk)/while/body/select_n" scheduling_name="x"}\n'
+        "  %loop_subtract_fusion.2 = f32[320,2,256,256]{3,2,1,0} fusion(%c), kind=kLoop, "
+        'calls=%fused_subtract.2, metadata={op_name="jit(run_chunk)/while/body/sub"}\n'
+    )
+    hlo = hlo_instructions(text)
+    assert hlo["loop_select_fusion_4"] == (
+        "(f32[320,2,256,256], f32[320,2,256,256])", "jit(run_chunk)/while/body/select_n"
+    )
+    assert hlo["loop_subtract_fusion.2"] == hlo["loop_subtract_fusion_2"] == (
+        "f32[320,2,256,256]", "jit(run_chunk)/while/body/sub"
+    )

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import envs  # noqa: F401  (XLA flags before jax starts)
 from sacla_jax.config import preset
 from sacla_jax.trainer import make_train, run_keys
+from sacla_jax.xla_flags import scan_compiler_options
 
 
 def matmul_peak_flops(n: int = 1024 if jax.default_backend() == "cpu" else 8192, reps: int = 20) -> float:
@@ -149,6 +150,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "program_memory_mb": program_memory_bytes(compiled) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
+        "compiler_options": scan_compiler_options(trainer.num_padded // devices, jax.default_backend()),
     }
 
 
@@ -199,6 +201,9 @@ def main(argv=None) -> int:
                   f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "
                   f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} |",
                   flush=True)
+    for row in out["train"]:
+        if row["compiler_options"]:
+            print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/xla_flags.py)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

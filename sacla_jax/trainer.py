@@ -26,6 +26,7 @@ from sacla_jax.learner import (
     make_update,
 )
 from sacla_jax.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
+from sacla_jax.xla_flags import scan_compiler_options
 
 
 class Health(NamedTuple):
@@ -186,6 +187,7 @@ def _make_train(config: Config, env) -> Trainer:
         donate_argnums=0,
         in_shardings=(chunk_shardings[0],),
         out_shardings=chunk_shardings,
+        compiler_options=scan_compiler_options(num_padded // mesh.size, jax.default_backend()),
     )
 
     return Trainer(

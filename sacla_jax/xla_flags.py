@@ -5,6 +5,15 @@
 - One host device per core, so the runs axis can be sharded over the cores: XLA runs a
   batched (vmapped) matmul on one thread, sharding puts each core to work.
 A user who sets XLA_FLAGS keeps exactly their own flags.
+
+Per-program options (`scan_compiler_options`) are passed to jit instead, as they depend
+on the program's shape:
+- On a GPU the scan body's kernels run as a command buffer (CUDA graph). XLA orders its
+  nodes as its latency-hiding schedule (LHS, one chain); CONCURRENT builds the graph from
+  the buffers' dependencies, so independent kernels (the env step, the networks' updates)
+  overlap. That pays while the kernels are small. H100, TF32, pendulum (session 10, same
+  call): 20 runs 18.7k -> 24.2k run-steps/s (1.29x), 80 runs 36.1k -> 41.4k (1.15x),
+  320 runs 38.6k -> 34.4k (0.89x). So CONCURRENT up to 80 runs per device.
 """
 
 import os
@@ -21,6 +30,20 @@ def default_xla_flags() -> str:
     if jaxlib_version.startswith("0.10."):
         flags.insert(0, "--xla_cpu_use_fusion_emitters=false")
     return " ".join(flags)
+
+
+CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE = 80
+SCHEDULING_OPTION = "xla_gpu_command_buffer_scheduling_mode"
+
+
+def scan_compiler_options(runs_per_device: int, backend: str) -> dict[str, str]:
+    """XLA options for the training chunk of `runs_per_device` runs on `backend` (see the
+    module docstring). None where the user's XLA_FLAGS already choose the scheduling."""
+    if backend != "gpu" or SCHEDULING_OPTION in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    if runs_per_device <= CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE:
+        return {SCHEDULING_OPTION: "CONCURRENT"}
+    return {}
 
 
 def set_default_xla_flags() -> None:

@@ -1,0 +1,30 @@
+"""Per-program XLA options: CONCURRENT command-buffer scheduling for small GPU programs only."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from sacla_jax.xla_flags import CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE, SCHEDULING_OPTION, scan_compiler_options
+
+
+def test_concurrent_graphs_for_few_runs_per_gpu_only(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    concurrent = {SCHEDULING_OPTION: "CONCURRENT"}
+    assert scan_compiler_options(1, "gpu") == concurrent
+    assert scan_compiler_options(CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE, "gpu") == concurrent
+    assert scan_compiler_options(CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE + 1, "gpu") == {}  # 320 runs: 0.89x
+    assert scan_compiler_options(20, "cpu") == {}
+
+
+def test_the_users_xla_flags_choose_the_scheduling(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", f"--{SCHEDULING_OPTION}=SERIALIZE")
+    assert scan_compiler_options(20, "gpu") == {}
+
+
+def test_the_option_name_and_value_are_ones_xla_parses():
+    # XLA validates the option on any backend: a typo in the name or value fails here.
+    fn = lambda x: x * 2.0
+    compiled = jax.jit(fn, compiler_options={SCHEDULING_OPTION: "CONCURRENT"}).lower(jnp.ones(3)).compile()
+    assert float(compiled(jnp.ones(3))[0]) == 2.0
+    with pytest.raises(Exception, match="not a valid enum value"):
+        jax.jit(fn, compiler_options={SCHEDULING_OPTION: "CONCURRENTLY"}).lower(jnp.ones(3)).compile()

@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import envs  # noqa: F401  (XLA flags before jax starts)
 from sacla_jax.config import preset
 from sacla_jax.trainer import make_train, run_keys
-from sacla_jax.xla_flags import scan_compiler_options
 
 
 def matmul_peak_flops(n: int = 1024 if jax.default_backend() == "cpu" else 8192, reps: int = 20) -> float:
@@ -150,7 +149,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "program_memory_mb": program_memory_bytes(compiled) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
-        "compiler_options": scan_compiler_options(trainer.num_padded // devices, jax.default_backend()),
+        "compiler_options": trainer.compiler_options,
     }
 
 

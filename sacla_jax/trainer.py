@@ -83,6 +83,7 @@ class Trainer(NamedTuple):
     init: object  # (key) -> TrainState
     run_chunk: object  # jit (TrainState, num_steps static) -> (TrainState, metrics[T, R])
     update: object  # the single-run gradient step, for tests and benchmarks
+    compiler_options: dict  # the XLA options run_chunk is compiled with (xla_flags.scan_compiler_options)
 
 
 def run_keys(config: Config, key: jax.Array | None = None) -> jax.Array:
@@ -179,6 +180,7 @@ def _make_train(config: Config, env) -> Trainer:
     def run_chunk(state: TrainState, num_steps: int):
         return jax.lax.scan(scan_body, state, None, length=num_steps)
 
+    compiler_options = scan_compiler_options(num_padded // mesh.size, jax.default_backend())
     state_shape = jax.eval_shape(init_sharded, run_keys(config))
     chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
     jit_chunk = jax.jit(
@@ -187,7 +189,7 @@ def _make_train(config: Config, env) -> Trainer:
         donate_argnums=0,
         in_shardings=(chunk_shardings[0],),
         out_shardings=chunk_shardings,
-        compiler_options=scan_compiler_options(num_padded // mesh.size, jax.default_backend()),
+        compiler_options=compiler_options,
     )
 
     return Trainer(
@@ -199,6 +201,7 @@ def _make_train(config: Config, env) -> Trainer:
         init=init_sharded,
         run_chunk=jit_chunk,
         update=update,
+        compiler_options=compiler_options,
     )
 
 

@@ -28,3 +28,13 @@ def test_the_option_name_and_value_are_ones_xla_parses():
     assert float(compiled(jnp.ones(3))[0]) == 2.0
     with pytest.raises(Exception, match="not a valid enum value"):
         jax.jit(fn, compiler_options={SCHEDULING_OPTION: "CONCURRENTLY"}).lower(jnp.ones(3)).compile()
+
+
+def test_the_trainer_compiles_with_the_options_it_reports():
+    # On this CPU the training chunk gets no per-program option, and says so.
+    from sacla_jax.config import preset
+    from sacla_jax.trainer import make_train
+    from tests.conftest import TINY
+
+    trainer = make_train(preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY))
+    assert trainer.compiler_options == scan_compiler_options(trainer.num_padded // trainer.mesh.size, "cpu") == {}

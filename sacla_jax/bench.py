@@ -149,7 +149,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "program_memory_mb": program_memory_bytes(compiled) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
-        "compiler_options": trainer.compiler_options,
+        "compiler_options": dict(trainer.compiler_options),
     }
 
 

@@ -219,7 +219,7 @@ def train(
         f"training {len(runs)} run(s) on {config.env} for {config.total_steps} steps "
         f"({', '.join(config.methods)} x {config.seeds} seed(s)) on {trainer.mesh.devices.size} "
         f"{jax.devices()[0].platform} device(s)"
-        + (f", XLA options {trainer.compiler_options}" if trainer.compiler_options else "")
+        + (f", XLA options {dict(trainer.compiler_options)}" if trainer.compiler_options else "")
         + "; compiling the training step first (tens of seconds on a CPU)..."
     )
     t_start = time.perf_counter()

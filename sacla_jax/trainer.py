@@ -83,7 +83,9 @@ class Trainer(NamedTuple):
     init: object  # (key) -> TrainState
     run_chunk: object  # jit (TrainState, num_steps static) -> (TrainState, metrics[T, R])
     update: object  # the single-run gradient step, for tests and benchmarks
-    compiler_options: dict  # the XLA options run_chunk is compiled with (xla_flags.scan_compiler_options)
+    # the XLA options run_chunk is compiled with (xla_flags.scan_compiler_options), as
+    # (name, value) pairs: a Trainer stays hashable (run._make_eval caches on it)
+    compiler_options: tuple
 
 
 def run_keys(config: Config, key: jax.Array | None = None) -> jax.Array:
@@ -180,7 +182,7 @@ def _make_train(config: Config, env) -> Trainer:
     def run_chunk(state: TrainState, num_steps: int):
         return jax.lax.scan(scan_body, state, None, length=num_steps)
 
-    compiler_options = scan_compiler_options(num_padded // mesh.size, jax.default_backend())
+    compiler_options = tuple(scan_compiler_options(num_padded // mesh.size, jax.default_backend()).items())
     state_shape = jax.eval_shape(init_sharded, run_keys(config))
     chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
     jit_chunk = jax.jit(
@@ -189,7 +191,7 @@ def _make_train(config: Config, env) -> Trainer:
         donate_argnums=0,
         in_shardings=(chunk_shardings[0],),
         out_shardings=chunk_shardings,
-        compiler_options=compiler_options,
+        compiler_options=dict(compiler_options),
     )
 
     return Trainer(

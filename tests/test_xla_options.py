@@ -37,4 +37,6 @@ def test_the_trainer_compiles_with_the_options_it_reports():
     from tests.conftest import TINY
 
     trainer = make_train(preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY))
-    assert trainer.compiler_options == scan_compiler_options(trainer.num_padded // trainer.mesh.size, "cpu") == {}
+    expected = scan_compiler_options(trainer.num_padded // trainer.mesh.size, "cpu")
+    assert dict(trainer.compiler_options) == expected == {}
+    hash(trainer)  # the in-training evaluation is cached on the trainer

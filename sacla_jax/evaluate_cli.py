@@ -256,6 +256,14 @@ def evaluate_run(
                     f"{suffix or 'main'} box (max - min = {flat['v_spread']:.1e} of its median), so its "
                     f"LV values are rounding-level and its ROA % there is not a stability estimate"
                 )
+            tiny = {e: flat[f"tiny_lv_{e}"] for e in estimators if flat[f"tiny_lv_{e}"] >= roa.TINY_LV_WARN}
+            if tiny and flat["v_spread"] >= roa.FLAT_V_SPREAD:
+                shares = ", ".join(f"{e} {share:.0f}%" for e, share in tiny.items())
+                log(
+                    f"warning: run {row['run']} ({row['method']}, seed {row['seed']}): on the {suffix or 'main'} "
+                    f"box most |LV| are below {roa.TINY_LV:g} x median V ({shares} of the points), where "
+                    f"a recompiled program can flip their signs: that ROA % counts rounding-level signs"
+                )
 
     if surface:
         first = {}
@@ -284,7 +292,8 @@ def evaluate_run(
         "point_sets": point_sets,
         "units": "roa_*, sublevel_* and undecided_* (LV exactly 0 or not finite) in % of the test "
         "points; level_* is the sublevel value c (null: every point decreases); v_spread = "
-        "(max V - min V) / median V (below 1e-3: V is flat and the ROA % there means little)",
+        "(max V - min V) / median V (below 1e-3: V is flat and the ROA % there means little); "
+        "tiny_lv_* = % of the finite-LV points with |LV| < 2e-4 x median V, rounding-level signs",
         "std": STD_NOTE,
         "runs": rows,
         "methods": summarize(rows, summary_keys(rows)),

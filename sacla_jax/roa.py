@@ -79,6 +79,12 @@ def roa_share(lie):
 
 
 FLAT_V_SPREAD = 1e-3
+# |LV| below TINY_LV x median V is rounding-level. Measured (session 10): the same Fetch
+# checkpoints evaluated by two compilations of the evaluator (another program around the
+# same MJX step) gave true LVs that differ by up to 2.7e-7, 1.8e-4 of the runs' median V
+# (1.5e-3), and flipped the sign at 12-209 of 4,913 main-box points per run.
+TINY_LV = 2e-4
+TINY_LV_WARN = 50.0  # % of a point set at which evaluate warns
 
 
 def flatness(v, lies: dict) -> dict:
@@ -88,14 +94,21 @@ def flatness(v, lies: dict) -> dict:
     (the paper's risk is minimised by a constant V = eps) makes every LV a rounding-level
     number, and eq. 7 then counts signs of noise. undecided_<e> = % of points whose LV by
     estimator e is exactly 0 or not finite: eq. 7 counts them as not decreasing.
+    tiny_lv_<e> = % of the points with a finite LV whose |LV| is below TINY_LV x median V:
+    signs that a recompiled program may flip (see TINY_LV), so a ROA % made mostly of them
+    measures rounding, not stability.
     """
     v = np.asarray(v, np.float64)
     v = v[np.isfinite(v)]
-    spread = float((v.max() - v.min()) / np.median(v)) if v.size and np.median(v) > 0 else float("nan")
+    median = float(np.median(v)) if v.size else float("nan")
+    spread = float((v.max() - v.min()) / median) if v.size and median > 0 else float("nan")
     out = {"v_spread": spread}
     for name, lie in lies.items():
-        lie = np.asarray(lie)
+        lie = np.asarray(lie, np.float64)
         out[f"undecided_{name}"] = float(100.0 * np.mean(~np.isfinite(lie) | (lie == 0)))
+        finite = lie[np.isfinite(lie)]
+        tiny = np.abs(finite) < TINY_LV * abs(median) if finite.size and np.isfinite(median) else None
+        out[f"tiny_lv_{name}"] = float(100.0 * np.mean(tiny)) if tiny is not None else float("nan")
     return out
 
 

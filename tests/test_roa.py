@@ -214,6 +214,9 @@ def test_cli_evaluate_writes_roa_json(evaluated, capsys):
         v = data["v"][r].astype(np.float64)
         assert row["v_spread"] == pytest.approx((v.max() - v.min()) / np.median(v), rel=1e-5)
         assert row["undecided_true"] == pytest.approx(100 * np.mean(~np.isfinite(lie[r]) | (lie[r] == 0)))
+        finite = lie[r][np.isfinite(lie[r])]
+        tiny = 100 * np.mean(np.abs(finite) < roa.TINY_LV * np.median(data["v"][r][np.isfinite(data["v"][r])]))
+        assert row["tiny_lv_true"] == pytest.approx(tiny, abs=1e-6)
     assert data["surface_v_samples"].shape == (2, 6, 8)
     assert list(data["surface_method"]) == ["sac", "sacla:0.5"]
 
@@ -342,6 +345,19 @@ def test_flatness_flags_a_constant_v_and_counts_undecided_points():
     assert out["v_spread"] < FLAT_V_SPREAD
     assert out["undecided_true"] == pytest.approx(100 * 91 / 101)  # 90 zeros and one NaN
     assert out["undecided_wm_mean"] == 0.0
+
+
+def test_tiny_lv_share_counts_rounding_level_signs_against_the_median_v():
+    from sacla_jax.roa import TINY_LV, flatness
+
+    v = np.linspace(1.0, 3.0, 101)  # median 2
+    lie = np.full(101, -1.0)
+    lie[:30] = -0.99 * TINY_LV * 2.0  # just below the tolerance: tiny
+    lie[30:40] = 1.01 * TINY_LV * 2.0  # just above: not tiny
+    lie[40] = np.inf  # not finite: left out of the share
+    out = flatness(v, {"true": lie, "wm_mean": np.zeros(101)})
+    assert out["tiny_lv_true"] == pytest.approx(100 * 30 / 100)
+    assert out["tiny_lv_wm_mean"] == 100.0 and out["undecided_wm_mean"] == 100.0
 
 
 def test_reach_summary_counts_unreached_and_failed_setups():

@@ -14,6 +14,7 @@ import argparse
 import json
 import shlex
 import shutil
+import statistics
 import sys
 from pathlib import Path
 
@@ -49,6 +50,32 @@ def _cell(stats: dict | None) -> str:
     if not stats or stats.get("mean") is None:
         return "n/a"
     return f"{stats['mean']:.2f} +- {stats['std']:.2f}"
+
+
+def _rounding_level_note(roa: dict) -> list[str]:
+    """A paragraph for each point set where most runs' true LVs are rounding-level
+    (`tiny_lv_*`, sacla_jax.roa.TINY_LV): the ROA % there counts signs of rounding."""
+    from sacla_jax.roa import TINY_LV, TINY_LV_WARN
+
+    def span(vals):
+        low, high = f"{min(vals):.0f}", f"{max(vals):.0f}"
+        return low if low == high else f"{low}-{high}"
+
+    lines = []
+    for suffix, name in (("", "main"), ("_goalbox", "goal box")):
+        shares = {e: [row[f"tiny_lv_{e}{suffix}"] for row in roa["runs"] if row.get(f"tiny_lv_{e}{suffix}") is not None]
+                  for e in ("true", "wm_mean", "wm_sample")}
+        true = shares["true"]
+        if not true or statistics.median(true) < TINY_LV_WARN:
+            continue
+        others = "; ".join(f"{e.replace('_', '-')}: {span(v)}%" for e, v in shares.items() if e != "true" and v)
+        lines += [
+            "",
+            f"On the {name} points most true Lie derivatives are rounding-level: in {span(true)}% of the "
+            f"points per run |LV| < {TINY_LV:g} x median V ({others}), where a recompiled program can flip "
+            "their signs. The ROA % there counts signs of rounding more than stability.",
+        ]
+    return lines
 
 
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
@@ -117,6 +144,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
                 "estimator is measured from where the arm really is; the WM estimators at the requested "
                 "observation, so the two do not look at the same states there.",
             ]
+    lines += _rounding_level_note(roa)
     ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
     order_ours = sorted(ours, key=ours.get, reverse=True)
     order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)

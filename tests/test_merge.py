@@ -493,3 +493,22 @@ def test_paper_report_says_where_the_arm_does_not_reach(tmp_path):
         row["unreached"] = 95.2
     roa_path.write_text(json.dumps(roa))
     assert "asks: 95.2% of them settle" in report()
+
+
+def test_paper_report_says_where_the_lie_derivatives_are_rounding_level(tmp_path):
+    from experiments.paper import write_report
+
+    run = fake_run(tmp_path / "grid")
+    report = lambda: write_report("pendulum", run, tmp_path / "r.md", "cmd", "cpu")
+    roa_path = run / "roa.json"
+    roa = json.loads(roa_path.read_text())
+    n = len(roa["runs"])
+    for i, row in enumerate(roa["runs"]):  # a minority of runs above 50 %: no note
+        row.update(tiny_lv_true=60.0 if i < n // 2 else 10.0, tiny_lv_wm_mean=5.0, tiny_lv_wm_sample=1.0)
+    roa_path.write_text(json.dumps(roa))
+    assert "rounding-level" not in report()
+    for i, row in enumerate(roa["runs"]):
+        row.update(tiny_lv_true=86.0 + i, tiny_lv_wm_mean=43.0, tiny_lv_wm_sample=11.0 + i)
+    roa_path.write_text(json.dumps(roa))
+    assert (f"On the main points most true Lie derivatives are rounding-level: in 86-{86 + n - 1}% of the points "
+            f"per run |LV| < 0.0002 x median V (wm-mean: 43%; wm-sample: 11-{11 + n - 1}%)") in report()

@@ -38,7 +38,7 @@ SCHEDULING_OPTION = "xla_gpu_command_buffer_scheduling_mode"
 
 def scan_compiler_options(runs_per_device: int, backend: str) -> dict[str, str]:
     """XLA options for the training chunk of `runs_per_device` runs on `backend` (see the
-    module docstring). None where the user's XLA_FLAGS already choose the scheduling."""
+    module docstring); empty where the user's XLA_FLAGS already choose the scheduling."""
     if backend != "gpu" or SCHEDULING_OPTION in os.environ.get("XLA_FLAGS", ""):
         return {}
     if runs_per_device <= CONCURRENT_GRAPH_MAX_RUNS_PER_DEVICE:

@@ -160,6 +160,9 @@ def summarize(rows: list[dict], keys: list[str]) -> dict:
     return out
 
 
+WM_DRAWS = "key folded with the run's seed (roa.run_eval_keys)"
+
+
 def summary_keys(rows: list[dict]) -> list[str]:
     """The per-method keys of roa.json "methods": every per-run scalar of every point set
     (roa_*, sublevel_*, level_*) in the rows' order, the sublevel values c (level_*) last.
@@ -289,6 +292,9 @@ def evaluate_run(
         "estimators": list(estimators),
         "num_samples": int(num_samples),
         "seed": int(seed),
+        # how the WM draws were keyed; `merge` refuses parts evaluated another way (the
+        # draws of older roa.json files depended on a run's index in its program)
+        "wm_draws": WM_DRAWS,
         "point_sets": point_sets,
         "units": "roa_*, sublevel_* and undecided_* (LV exactly 0 or not finite) in % of the test "
         "points; level_* is the sublevel value c (null: every point decreases); v_spread = "

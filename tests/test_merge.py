@@ -512,3 +512,17 @@ def test_paper_report_says_where_the_lie_derivatives_are_rounding_level(tmp_path
     roa_path.write_text(json.dumps(roa))
     assert (f"On the main points most true Lie derivatives are rounding-level: in 86-{86 + n - 1}% of the points "
             f"per run |LV| < 0.0002 x median V (wm-mean: 43%; wm-sample: 11-{11 + n - 1}%)") in report()
+
+
+def test_refuses_parts_whose_wm_draws_were_keyed_differently(tmp_path):
+    # A part evaluated before the draws were keyed by seed has no wm_draws field.
+    from sacla_jax.evaluate_cli import WM_DRAWS
+
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    _edit_json(a / "roa.json", lambda d: d.update(wm_draws=WM_DRAWS))
+    with pytest.raises(ConfigError, match="roa.json wm_draws: .*a has .*seed.*b has None"):
+        merge_dirs(tmp_path / "out", [a, b])
+    _edit_json(b / "roa.json", lambda d: d.update(wm_draws=WM_DRAWS))
+    merge_dirs(tmp_path / "out", [a, b])
+    assert json.loads((tmp_path / "out" / "roa.json").read_text())["wm_draws"] == WM_DRAWS

@@ -190,6 +190,7 @@ def evaluated(tiny_run):
 def test_cli_evaluate_writes_roa_json(evaluated, capsys):
     result = json.loads((evaluated / "roa.json").read_text())
     assert result["env"] == "pendulum" and result["step"] == 300
+    assert result["wm_draws"] == "key folded with the run's seed (roa.run_eval_keys)"
     assert result["point_sets"]["main"] == {"box": 2.0, "points_per_axis": 71, "n": 5041}
     keys = ["roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true"]
     assert [r["method"] for r in result["runs"]] == ["sac", "sac", "sacla:0.5", "sacla:0.5"]

@@ -11,7 +11,7 @@ on the program's shape:
 - On a GPU the scan body's kernels run as a command buffer (CUDA graph). XLA orders its
   nodes as its latency-hiding schedule (LHS, one chain); CONCURRENT builds the graph from
   the buffers' dependencies, so independent kernels (the env step, the networks' updates)
-  overlap. That pays while the kernels are small. H100, TF32, pendulum (session 10, same
+  can overlap. That pays while the kernels are small. H100, TF32, pendulum (session 10, same
   call): 20 runs 18.7k -> 24.2k run-steps/s (1.29x), 80 runs 36.1k -> 41.4k (1.15x),
   320 runs 38.6k -> 34.4k (0.89x). So CONCURRENT up to 80 runs per device.
 """

@@ -69,3 +69,18 @@ def test_trace_kernel_names_find_their_instruction_and_tuple_shapes():
     assert hlo["loop_subtract_fusion.2"] == hlo["loop_subtract_fusion_2"] == (
         "f32[320,2,256,256]", "jit(run_chunk)/while/body/sub"
     )
+
+
+def test_same_results_names_every_leaf_that_differs():
+    import numpy as np
+
+    from experiments.gpu.same_results import differences
+
+    a = {"['w']": np.arange(4.0, dtype=np.float32), "['n']": np.array([np.nan]), "['k']": np.zeros(2)}
+    assert differences(a, dict(a)) == []
+    b = {**a, "['w']": a["['w']"] + np.float32([0, 0, 1e-6, 0])}
+    b.pop("['k']")
+    b["['x']"] = np.ones(1)
+    out = differences(a, b)
+    assert out[:2] == ["['k']: only in one file", "['x']: only in one file"]
+    assert len(out) == 3 and out[2].startswith("['w']: differs, largest gap 9.54e-07")

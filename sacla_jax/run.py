@@ -70,16 +70,30 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 
 class Progress:
-    """One status line: steps/s, ETA, mean episode return and losses."""
+    """One status line: steps/s, ETA, mean episode return and losses.
 
-    def __init__(self, total: int, start: int, enabled: bool = True):
-        self.total, self.start, self.t0, self.enabled = total, start, time.perf_counter(), enabled
+    The rate is measured from the first update on, so the first chunk's compilation does not
+    drag the rate and the ETA down for the rest of the run (in-training evaluations, which
+    recur, stay in it)."""
+
+    def __init__(self, total: int, start: int, enabled: bool = True, clock=time.perf_counter):
+        self.total, self.enabled, self.clock = total, enabled, clock
+        self.mark = (start, clock())  # (step, time) the rate is measured from
+        self.first = True
+
+    def rate(self, step: int) -> float:
+        """Steps per second (of each run) since the mark; the first call moves the mark."""
+        mark_step, mark_time = self.mark
+        now = self.clock()
+        rate = (step - mark_step) / max(now - mark_time, 1e-9)
+        if self.first:
+            self.mark, self.first = (step, now), False
+        return rate
 
     def update(self, step: int, rows: list[dict], num_runs: int) -> None:
         if not self.enabled:
             return
-        elapsed = time.perf_counter() - self.t0
-        rate = (step - self.start) / max(elapsed, 1e-9)
+        rate = self.rate(step)
         eta = (self.total - step) / max(rate, 1e-9)
         frac = step / self.total
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))

@@ -7,6 +7,9 @@ the same keys and saves its final training state; `--compare` checks two such fi
 
 For the CONCURRENT command-buffer scheduling the trainer uses on a GPU (sacla_jax/xla_flags.py):
 the kernels are the same, only their order in the graph changes, so the states must be equal.
+Add --xla_gpu_autotune_level=0 to both processes' XLA_FLAGS: otherwise each compilation's
+GEMM autotuning may choose other algorithms, and even two LHS processes differ (session 11,
+H100: LHS vs LHS differ; with autotune level 0, LHS vs CONCURRENT are bitwise equal).
 """
 
 from __future__ import annotations

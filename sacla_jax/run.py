@@ -151,7 +151,9 @@ def _make_eval(config: Config, trainer):
 
 
 class _StopFlag:
-    """SIGINT sets it; the loop finishes the chunk in flight, checkpoints and stops."""
+    """SIGINT or SIGTERM sets it; the loop finishes the chunk in flight, checkpoints and
+    stops. SIGTERM is what `timeout`, `docker stop` and batch schedulers (SLURM before its
+    kill) send, so a job that runs out of time keeps its last chunk."""
 
     def __init__(self):
         self.set = False
@@ -164,14 +166,14 @@ class _StopFlag:
             self.set = True
 
         try:
-            self._previous = signal.signal(signal.SIGINT, handler)
-        except ValueError:  # not the main thread: no handler, Ctrl-C behaves as usual
+            self._previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:  # not the main thread: no handler, signals behave as usual
             self._previous = None
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for sig, previous in (self._previous or {}).items():
+            signal.signal(sig, previous)
 
 
 class _TensorBoard:
@@ -228,6 +230,11 @@ def train(
         state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
         _truncate_metrics(out / "metrics.jsonl", step)
         log(f"resumed {out} at step {step}")
+    elif resume:
+        # Stopped before its first checkpoint: start over, and drop the rows of that attempt
+        # so metrics.jsonl does not hold two of each step.
+        _truncate_metrics(out / "metrics.jsonl", 0)
+        log(f"{out} has no checkpoint yet: training it from step 0")
     runs = config.runs()
     log(
         f"training {len(runs)} run(s) on {config.env} for {config.total_steps} steps "

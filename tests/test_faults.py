@@ -1,6 +1,6 @@
 """Faults with real processes (slow: `make test-slow`): SIGKILL at a random moment leaves
 the last checkpoint intact and --resume finishes with the same metrics as an uninterrupted
-run; SIGINT checkpoints and exits cleanly; sharding over 4 host devices changes nothing."""
+run; SIGINT and SIGTERM checkpoint and exit cleanly; sharding over 4 host devices changes nothing."""
 
 import json
 import os
@@ -67,10 +67,11 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigint_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_stop_signal_saves_a_checkpoint_and_exits_cleanly(tmp_path, signum):
     proc = _cli(tmp_path / "run")
     _wait_for_checkpoint(tmp_path / "run", proc)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     output, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, output
     assert "interrupted at step" in output and "--resume" in output

@@ -60,6 +60,19 @@ def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
 
 
+def test_resume_before_the_first_checkpoint_starts_over(tiny_run, tmp_path):
+    # Stopped (SIGKILL, say) after writing metrics rows but before any checkpoint: --resume
+    # trains from step 0 and must not keep that attempt's rows beside the new ones.
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    shutil.rmtree(copy / "checkpoints")
+    (copy / "summary.json").unlink()
+    logged = []
+    train(None, copy, resume=True, progress=False, log=logged.append)
+    assert any("no checkpoint yet" in line for line in logged)
+    assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
 def test_finished_run_is_not_overwritten(tiny_run):
     from sacla_jax.run import RunDirError
 

@@ -19,6 +19,14 @@
 # about 15 s: the evaluation may then use all the time left.
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
+# A grid longer than one call (Fetch: 320k steps at about 240 steps/s for 20 runs with TF32 on
+# an H100, about 23 min) trains over several calls on the same warm machine: the run directory
+# (/tmp/grid-ENV) and the compile cache stay there between calls, and a call that finds the
+# run directory resumes it. Send the next call within the machine's 30 s warm period:
+#   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=100000 TRAIN_S=560 EVAL_S=0 TOTAL_S=585 (calls 1, 2)
+#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 TOTAL_S=585                      (call 3)
+# A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
+# each of which writes every run's full buffer.
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
@@ -27,11 +35,16 @@ ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
 R=/tmp/grid-$ENV
 {
   set -x
-  timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --env "$ENV" \
-    --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS" --out "$R" \
-    --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS
-  # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S.
-  timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
+  if [ -f "$R/config.json" ]; then  # an earlier call on this (warm) machine started it
+    TRAIN=(--resume "$R")
+  else
+    TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
+           --out "$R" --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS)
+  fi
+  timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --no-progress "${TRAIN[@]}"
+  # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S; 0 skips it
+  # (a call that only trains on, the next call resuming).
+  [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
     python3 -m sacla_jax evaluate "$R"
 } > "$OUT/run.log" 2>&1
 for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done

@@ -13,7 +13,8 @@ on the program's shape:
   the buffers' dependencies, so independent kernels (the env step, the networks' updates)
   can overlap. That pays while the kernels are small. H100, TF32, pendulum (session 10, same
   call): 20 runs 18.7k -> 24.2k run-steps/s (1.29x), 80 runs 36.1k -> 41.4k (1.15x),
-  320 runs 38.6k -> 34.4k (0.89x). So CONCURRENT up to 80 runs per device.
+  320 runs 38.6k -> 34.4k (0.89x); Fetch at 20 runs 3.5k -> 4.7k (1.37x, session 11).
+  So CONCURRENT up to 80 runs per device.
   Only the order changes: with the GEMM autotuner off, both train bit for bit alike
   (session 11, experiments/gpu/same_results.py). With it on, any two compilations may pick
   other matmul algorithms, so two processes differ anyway (README, Reliability).

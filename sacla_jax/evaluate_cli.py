@@ -36,7 +36,9 @@ def register(sub) -> None:
         "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n",
         help="ROA %% of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
     )
-    p.add_argument("run", type=Path, help="run directory")
+    p.add_argument(
+        "run", type=Path, help="run directory (with checkpoints, or only the export/ of `sacla-jax export`)"
+    )
     p.add_argument(
         "--points", type=int, default=None, help="grid points per axis (default: pendulum 71, fetch 17)"
     )
@@ -115,9 +117,15 @@ def validate_args(args) -> tuple[str, ...]:
 
 
 def checkpoint_steps(run: Path) -> list[int]:
+    """Steps `evaluate --checkpoint` can take: the checkpoints, or the export's one step
+    where a run directory has no checkpoints (trained elsewhere, see export.load_run_params)."""
     folder = Path(run) / "checkpoints"
     if not folder.is_dir():
-        return []
+        meta = Path(run) / "export" / "export.json"
+        try:
+            return [int(json.loads(meta.read_text())["step"])] if meta.is_file() else []
+        except (ValueError, KeyError, TypeError):
+            return []
     return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
 
 
@@ -198,15 +206,14 @@ def evaluate_run(
 
     from sacla_jax import roa
     from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic
-    from sacla_jax.export import load_run_state
+    from sacla_jax.export import load_run_params
     from sacla_jax.run import enable_compile_cache
 
     run_dir = Path(run_dir)
     enable_compile_cache()
-    config, trainer, state, step = load_run_state(run_dir, checkpoint)
+    config, trainer, params, step = load_run_params(run_dir, checkpoint)
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
     env, nets = trainer.env.unwrapped, trainer.nets
-    params = state.runs.learner.params
     runs = config.runs()
     # WM draws keyed by each run's seed (roa.run_eval_keys): a run gets the same numbers
     # whichever runs its program held, so merged parts equal the one program.

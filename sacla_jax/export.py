@@ -35,6 +35,57 @@ def load_run_state(run_dir: Path, step: int | None = None):
     return config, trainer, state, step
 
 
+class ModelParams(NamedTuple):
+    """The parameters evaluation reads (learner.Params has these fields and more)."""
+
+    actor: dict
+    nlf: dict
+    wm: dict
+
+
+def load_run_params(run_dir: Path, step: int | None = None):
+    """(config, trainer, params, step) for evaluating a run directory: from its checkpoints,
+    or, where it has none, from its export/ (a run trained on another machine and brought
+    back with `sacla-jax export`, without the checkpoints' replay buffers)."""
+    run_dir = Path(run_dir)
+    export_dir = run_dir / "export"
+    if (run_dir / "checkpoints").is_dir() or not (export_dir / "export.json").is_file():
+        config, trainer, state, step = load_run_state(run_dir, step)
+        return config, trainer, state.runs.learner.params, step
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise CheckpointError(f"{run_dir}: no config.json, so it is not a run directory")
+    config = Config.from_dict(json.loads(config_path.read_text()))
+    exported, _, tree, exported_step = read_export(export_dir)
+    if exported != config:
+        raise CheckpointError(f"{export_dir}: its config.json is not {config_path}; it is another run's export")
+    if step is not None and step != exported_step:
+        raise CheckpointError(f"{run_dir}: no checkpoint at step {step}; its export/ holds step {exported_step}")
+    params = ModelParams(**{name: jax.tree_util.tree_map(jnp.asarray, tree[name]) for name in ModelParams._fields})
+    return config, make_train(config), params, exported_step
+
+
+def read_export(path: Path) -> tuple[Config, list[dict], dict, int]:
+    """(config, runs, parameter tree with a leading runs axis, step) of an export folder."""
+    path = Path(path)
+    for name in ("config.json", "runs.json", "export.json", "params"):
+        if not (path / name).exists():
+            raise CheckpointError(f"{path}: missing {name}; not a sacla-jax export (sacla-jax export RUN)")
+    try:
+        config = Config.from_dict(json.loads((path / "config.json").read_text()))
+        runs = json.loads((path / "runs.json").read_text())
+        step = int(json.loads((path / "export.json").read_text())["step"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: unreadable export metadata: {err}") from None
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            tree = ckpt.restore((path / "params").absolute())
+    except Exception as err:
+        raise CheckpointError(f"{path / 'params'} is unreadable: {err}") from None
+    # host copies (numpy), see checkpoint.py
+    return config, runs, jax.tree_util.tree_map(np.asarray, tree), step
+
+
 def export_run(run_dir: Path, out: Path | None = None, step: int | None = None) -> Path:
     """Write actor, NLF and WM parameters of every run, with the config, to `out`."""
     config, _, state, step = load_run_state(run_dir, step)
@@ -78,21 +129,12 @@ def load(path: Path, run: int = 0) -> Model:
     path = Path(path)
     if (path / "export").is_dir() and not (path / "export.json").is_file():
         path = path / "export"
-    for name in ("config.json", "runs.json", "export.json", "params"):
-        if not (path / name).exists():
-            raise CheckpointError(f"{path}: missing {name}; not a sacla-jax export (sacla-jax export RUN)")
-    config = Config.from_dict(json.loads((path / "config.json").read_text()))
-    runs = json.loads((path / "runs.json").read_text())
+    config, runs, tree, _ = read_export(path)
     if not 0 <= run < len(runs):
         raise ValueError(f"run: {run} out of range; this export holds runs 0..{len(runs) - 1}")
     env = envs.make(config.env)
     nets = make_networks(config, env.observation_size, env.action_size)
-    try:
-        with ocp.StandardCheckpointer() as ckpt:
-            tree = ckpt.restore((path / "params").absolute())
-    except Exception as err:
-        raise CheckpointError(f"{path / 'params'} is unreadable: {err}") from None
-    pick = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[run]), tree)  # host copy, see checkpoint.py
+    pick = jax.tree_util.tree_map(lambda x: jnp.asarray(x[run]), tree)
 
     @jax.jit
     def policy(obs):

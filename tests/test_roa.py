@@ -286,6 +286,35 @@ def test_true_estimator_against_c_mujoco(evaluated, pendulum):
         assert float(lie) == pytest.approx(float(data["lie_true"][2, i]), rel=1e-3, abs=1e-5)
 
 
+def test_evaluate_a_run_brought_back_as_an_export(evaluated, tmp_path, capsys):
+    # A run trained on another machine comes back as its small files and export/ (no
+    # checkpoints, which hold the buffers): evaluate gives the numbers of the checkpoint.
+    import shutil
+
+    from sacla_jax.cli import main
+    from sacla_jax.export import export_run
+
+    run = tmp_path / "brought_back"
+    run.mkdir()
+    for name in ("config.json", "runs.json", "metrics.jsonl"):
+        shutil.copy(evaluated / name, run / name)
+    export_run(evaluated, run / "export")
+    args = ["--estimators", "wm_sample,wm_mean", "--surface-steps", "6", "--surface-samples", "8"]
+    assert main(["evaluate", str(run), "--checkpoint", "150"] + args) == 2
+    assert "have: 300" in capsys.readouterr().err
+    assert main(["evaluate", str(run), *args]) == 0
+    ours, theirs = (json.loads((d / "roa.json").read_text()) for d in (run, evaluated))
+    assert ours["step"] == theirs["step"] == 300
+    for a, b in zip(ours["runs"], theirs["runs"], strict=True):
+        for key in ("roa_wm_sample", "roa_wm_mean", "sublevel_wm_mean", "v_spread"):
+            assert a[key] == pytest.approx(b[key], abs=1e-6), key
+    other = json.loads((run / "config.json").read_text())
+    other["seeds"] = 3
+    (run / "config.json").write_text(json.dumps(other))
+    assert main(["evaluate", str(run), *args]) == 2
+    assert "another run's export" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "argv, flag",
     [

@@ -24,7 +24,7 @@
 # (/tmp/grid-ENV) and the compile cache stay there between calls, and a call that finds the
 # run directory resumes it. Send the next call within the machine's 30 s warm period:
 #   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=100000 TRAIN_S=560 EVAL_S=0 TOTAL_S=585 (calls 1, 2)
-#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 TOTAL_S=585                      (call 3)
+#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 TOTAL_S=585 EXPORT=1             (call 3)
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
 source experiments/gpu/setup.sh
@@ -42,6 +42,9 @@ R=/tmp/grid-$ENV
            --out "$R" --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS)
   fi
   timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --no-progress "${TRAIN[@]}"
+  # EXPORT=1: the actor, NLF and WM parameters come back as export.tar (a few MB, where the
+  # checkpoint holds every run's buffer), so `sacla-jax evaluate` can run on another machine.
+  [ -n "${EXPORT:-}" ] && rm -rf "$R/export" && python3 -m sacla_jax export "$R" && tar -cf "$OUT/export.tar" -C "$R" export
   # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S; 0 skips it
   # (a call that only trains on, the next call resuming).
   [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \

@@ -45,6 +45,7 @@ ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
 
 N_SUBSTEPS = 20
+GPU_UNROLL = 1  # substeps per loop iteration on a GPU (FetchReach.unroll_substeps); not yet timed
 MAX_EPISODE_STEPS = 50
 ACTION_SCALE = 0.05
 TARGET_RANGE = 0.15
@@ -403,10 +404,17 @@ class FetchReach(Env):
 
     def __init__(self, reward_type: str = "sparse", contacts: str = "table",
                  iterations: int = 3, ls_iterations: int = 1, weld_jdot: bool = True,
-                 freeze=FROZEN_JOINTS, **kwargs):
+                 freeze=FROZEN_JOINTS, unroll_substeps: int | None = None, **kwargs):
         if reward_type not in ("sparse", "dense"):
             raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
         self.reward_type = reward_type
+        # Substeps per iteration of the substep loop (a divisor of N_SUBSTEPS; N_SUBSTEPS:
+        # one straight-line program). None: 1 on the CPU, GPU_UNROLL elsewhere. On a GPU
+        # each loop iteration waits for its trip test on the host; on the CPU a loop costs
+        # nothing, and 20 copies of the substep compile for minutes instead of seconds.
+        if unroll_substeps is not None and (unroll_substeps < 1 or N_SUBSTEPS % unroll_substeps != 0):
+            raise ValueError(f"unroll_substeps must divide {N_SUBSTEPS}, got {unroll_substeps}")
+        self.unroll_substeps = unroll_substeps
         m0 = original_model()
         setup = env_setup(m0)  # on the unmodified model: Gymnasium's exact initial state
         self.initial_gripper_xpos = setup["initial_gripper_xpos"]
@@ -486,7 +494,9 @@ class FetchReach(Env):
         m = self._m
         d_base = self._d0.replace(mocap_pos=mocap_pos[None].astype(self._d0.mocap_pos.dtype),
                                   mocap_quat=mocap_quat[None].astype(self._d0.mocap_quat.dtype))
-        return jax.lax.fori_loop(0, n, lambda _, c: self._substep(m, d_base, *c), (q, v, w))
+        k = self.unroll_substeps or (1 if jax.default_backend() == "cpu" else GPU_UNROLL)
+        k = k if n % k == 0 else 1  # n: one env step, or reset_to's settling of 10
+        return jax.lax.fori_loop(0, n, lambda _, c: self._substep(m, d_base, *c), (q, v, w), unroll=k)
 
     def _settled_data(self, q, v, w):
         """_step_callback: block the gripper (finger qpos -> 0), then forward kinematics."""

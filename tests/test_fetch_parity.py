@@ -120,6 +120,28 @@ def test_episode_parity(name, fns, genv):
         assert z_ref.min() < 0.43 and z_ours.min() > 0.41
 
 
+@pytest.mark.slow  # compiles a step of 5 unrolled substeps: about a minute here
+def test_unrolled_substeps_keep_parity(fns, genv):
+    """On a GPU the substeps run unrolled (FetchReach.unroll_substeps): the same physics, so
+    the same parity with the original, and the looped env's states to float rounding."""
+    step = jax.jit(fr.FetchReach(unroll_substeps=5).step)
+    genv.reset(seed=1)
+    looped = unrolled = fns["reset"](jax.random.PRNGKey(1))
+    genv.unwrapped.goal = np.asarray(looped.info["goal"], np.float64).copy()
+    for a in SEQS["into_table"]:
+        obs, *_ = genv.step(a.astype(np.float32))
+        looped = fns["step"](looped, jnp.asarray(a, jnp.float32))
+        unrolled = step(unrolled, jnp.asarray(a, jnp.float32))
+        assert np.abs(np.asarray(unrolled.obs[6:9]) - obs["observation"][0:3]).max() < GRIP_TOL
+        np.testing.assert_allclose(np.asarray(unrolled.obs), np.asarray(looped.obs), atol=1e-4)
+
+
+@pytest.mark.parametrize("unroll", [0, 3, 40])
+def test_unroll_must_divide_the_substeps(unroll):
+    with pytest.raises(ValueError, match="unroll_substeps must divide 20"):
+        fr.FetchReach(unroll_substeps=unroll)
+
+
 def test_actions_clipped(env, fns):
     """Out-of-range actions act as their clipped values (the original clips to [-1, 1])."""
     s = fns["reset"](jax.random.PRNGKey(1))

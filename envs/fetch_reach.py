@@ -45,7 +45,7 @@ ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
 
 N_SUBSTEPS = 20
-GPU_UNROLL = 1  # substeps per loop iteration on a GPU (FetchReach.unroll_substeps); not yet timed
+GPU_UNROLL = 5  # substeps per loop iteration on a GPU: 1.08x at 20 runs on an H100 (bench_gpu.md, session 12)
 MAX_EPISODE_STEPS = 50
 ACTION_SCALE = 0.05
 TARGET_RANGE = 0.15

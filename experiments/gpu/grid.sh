@@ -19,12 +19,16 @@
 # about 15 s: the evaluation may then use all the time left.
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
-# A grid longer than one call (Fetch: 320k steps at about 240 steps/s for 20 runs with TF32 on
-# an H100, about 23 min) trains over several calls on the same warm machine: the run directory
+# A grid longer than one call (Fetch: 320k steps at about 258 steps/s for 20 runs with TF32 on
+# an H100, about 21 min) trains over several calls on the same warm machine: the run directory
 # (/tmp/grid-ENV) and the compile cache stay there between calls, and a call that finds the
 # run directory resumes it. Send the next call within the machine's 30 s warm period:
-#   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=100000 TRAIN_S=560 EVAL_S=0 TOTAL_S=585 (calls 1, 2)
-#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 TOTAL_S=585 EXPORT=1             (call 3)
+#   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=100000 TRAIN_S=530 EVAL_S=0 TOTAL_S=585 (calls 1, 2)
+#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 EVAL_S=0 EXPORT=1               (call 3)
+# TRAIN_S=530 leaves the 600-s call room for the wheels, the stop's checkpoint and the copies.
+# Call 3's export.tar unpacked into a run directory with the returned files evaluates on any
+# machine (`sacla-jax evaluate`, see README); drop EVAL_S=0 to evaluate on the GPU instead.
+# Checkpoints need orbax-checkpoint and tensorstore among the wheels (.whl).
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
 source experiments/gpu/setup.sh

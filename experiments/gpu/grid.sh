@@ -27,7 +27,11 @@
 #   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 EVAL_S=0 EXPORT=1               (call 3)
 # TRAIN_S=530 leaves the 600-s call room for the wheels, the stop's checkpoint and the copies.
 # Call 3's export.tar unpacked into a run directory with the returned files evaluates on any
-# machine (`sacla-jax evaluate`, see README); drop EVAL_S=0 to evaluate on the GPU instead.
+# machine (see README); drop EVAL_S=0 to evaluate on the GPU instead. Here, with D the call's
+# files_at folder:
+#   mkdir runs/fetch_gpu && cp D/{config,runs,summary}.json D/metrics.jsonl runs/fetch_gpu/
+#   tar -xf D/export.tar -C runs/fetch_gpu && sacla-jax evaluate runs/fetch_gpu && sacla-jax plot runs/fetch_gpu
+#   python -m experiments.paper --env fetch_reach --report-only runs/fetch_gpu --results experiments/results/fetch_reach.md ...
 # Checkpoints need orbax-checkpoint and tensorstore among the wheels (.whl).
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.

@@ -18,9 +18,8 @@ from sacla_jax.networks import deterministic_action
 from sacla_jax.trainer import make_train, run_keys
 
 
-def load_run_state(run_dir: Path, step: int | None = None):
-    """(config, trainer, TrainState, step) of a run directory's checkpoint."""
-    run_dir = Path(run_dir)
+def _run_config(run_dir: Path) -> Config:
+    """The config of a run directory that can hold trained parameters (not a merge's output)."""
     config_path = run_dir / "config.json"
     if not config_path.is_file():
         raise CheckpointError(f"{run_dir}: no config.json, so it is not a run directory")
@@ -28,7 +27,13 @@ def load_run_state(run_dir: Path, step: int | None = None):
 
     if merged_note(run_dir):  # before building the trainer: say why there is no checkpoint
         raise CheckpointError(merged_note(run_dir))
-    config = Config.from_dict(json.loads(config_path.read_text()))
+    return Config.from_dict(json.loads(config_path.read_text()))
+
+
+def load_run_state(run_dir: Path, step: int | None = None):
+    """(config, trainer, TrainState, step) of a run directory's checkpoint."""
+    run_dir = Path(run_dir)
+    config = _run_config(run_dir)
     trainer = make_train(config)
     like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
     state, step = restore_state(run_dir / "checkpoints", like, step, num_runs=config.num_runs)
@@ -52,13 +57,10 @@ def load_run_params(run_dir: Path, step: int | None = None):
     if (run_dir / "checkpoints").is_dir() or not (export_dir / "export.json").is_file():
         config, trainer, state, step = load_run_state(run_dir, step)
         return config, trainer, state.runs.learner.params, step
-    config_path = run_dir / "config.json"
-    if not config_path.is_file():
-        raise CheckpointError(f"{run_dir}: no config.json, so it is not a run directory")
-    config = Config.from_dict(json.loads(config_path.read_text()))
+    config = _run_config(run_dir)
     exported, _, tree, exported_step = read_export(export_dir)
     if exported != config:
-        raise CheckpointError(f"{export_dir}: its config.json is not {config_path}; it is another run's export")
+        raise CheckpointError(f"{export_dir}: its config.json is not {run_dir / 'config.json'}; another run's export")
     if step is not None and step != exported_step:
         raise CheckpointError(f"{run_dir}: no checkpoint at step {step}; its export/ holds step {exported_step}")
     params = ModelParams(**{name: jax.tree_util.tree_map(jnp.asarray, tree[name]) for name in ModelParams._fields})

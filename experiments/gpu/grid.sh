@@ -35,30 +35,61 @@
 # Checkpoints need orbax-checkpoint and tensorstore among the wheels (.whl).
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
+# SPLIT="sac,sacla:0.5|sacla:1,polyc:0.5" trains the parts as separate processes side by side
+# on the one GPU (each a latency-bound program of 10 runs that leaves the GPU idle between its
+# small kernels, which the other fills). Each part's small files and export come back as
+# part-<i>.tar (the tool returns at most 8 files); join them here with `sacla-jax merge`
+# after evaluating each (see README). Every part gets 0.9 / parts of the GPU memory.
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
 [ -f .xla_cache.tar ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE"
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
-R=/tmp/grid-$ENV
-{
-  set -x
+SMALL_FILES=(config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz)
+
+train_part() {  # train_part RUN_DIR METHODS: train (or resume) one run directory
+  local R=$1 TRAIN
   if [ -f "$R/config.json" ]; then  # an earlier call on this (warm) machine started it
     TRAIN=(--resume "$R")
   else
-    TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
+    TRAIN=(--env "$ENV" --methods "$2" --seeds 5 --steps "$STEPS"
            --out "$R" --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS)
   fi
   timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --no-progress "${TRAIN[@]}"
-  # EXPORT=1: the actor, NLF and WM parameters come back as export.tar (a few MB, where the
-  # checkpoint holds every run's buffer), so `sacla-jax evaluate` can run on another machine.
-  [ -n "${EXPORT:-}" ] && rm -rf "$R/export" && python3 -m sacla_jax export "$R" && tar -cf "$OUT/export.tar" -C "$R" export
-  # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S; 0 skips it
-  # (a call that only trains on, the next call resuming).
-  [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
-    python3 -m sacla_jax evaluate "$R"
-} > "$OUT/run.log" 2>&1
-for f in config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+  # EXPORT=1: the actor, NLF and WM parameters come back (a few MB, where the checkpoint
+  # holds every run's buffer), so `sacla-jax evaluate` can run on another machine.
+  if [ -n "${EXPORT:-}" ]; then rm -rf "$R/export" && python3 -m sacla_jax export "$R"; fi
+}
+
+if [ -n "${SPLIT:-}" ]; then
+  IFS='|' read -r -a PARTS <<< "$SPLIT"
+  export XLA_PYTHON_CLIENT_MEM_FRACTION
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / ${#PARTS[@]}, 3))")
+  for i in "${!PARTS[@]}"; do
+    (set -x; train_part "/tmp/grid-$ENV-$i" "${PARTS[$i]}") > "$OUT/part-$i.log" 2>&1 &
+  done
+  wait
+  for i in "${!PARTS[@]}"; do
+    R=/tmp/grid-$ENV-$i
+    names=()
+    for f in "${SMALL_FILES[@]}" export; do [ -e "$R/$f" ] && names+=("$f"); done
+    tar -cf "$OUT/part-$i.tar" -C "$R" "${names[@]}"
+    { echo "== part $i: ${PARTS[$i]}"; grep -v '^+' "$OUT/part-$i.log"; } >> "$OUT/run.log"
+    rm "$OUT/part-$i.log"
+  done
+else
+  R=/tmp/grid-$ENV
+  {
+    set -x
+    train_part "$R" "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}"
+    [ -n "${EXPORT:-}" ] && tar -cf "$OUT/export.tar" -C "$R" export
+    # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S; 0 skips
+    # it (a call that only trains on, the next call resuming).
+    [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
+      python3 -m sacla_jax evaluate "$R"
+  } > "$OUT/run.log" 2>&1
+  for f in "${SMALL_FILES[@]}"; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+fi
 tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
 LEFT=$((${TOTAL_S:-585} - SECONDS))
 if [ "$LEFT" -gt 80 ]; then

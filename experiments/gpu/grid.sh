@@ -36,10 +36,13 @@
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
 # SPLIT="sac,sacla:0.5|sacla:1,polyc:0.5" trains the parts as separate processes side by side
-# on the one GPU (each a latency-bound program of 10 runs that leaves the GPU idle between its
-# small kernels, which the other fills). Each part's small files and export come back as
-# part-<i>.tar (the tool returns at most 8 files); join them here with `sacla-jax merge`
-# after evaluating each (see README). Every part gets 0.9 / parts of the GPU memory.
+# on the one GPU, under CUDA MPS: a 20-run Fetch step is a long chain of small dependent kernels
+# that leaves most SMs idle, and MPS lets the parts' kernels run at the same time. Without MPS
+# the processes only time-slice the GPU, and as a step of 10 runs costs about what one of 20
+# does, splitting would halve the throughput: so when MPS does not start (or its client test
+# fails) the grid runs unsplit. Each part's small files and export come back as part-<i>.tar
+# (the tool returns at most 8 files); join them here with `sacla-jax merge` after evaluating
+# each (see README). Every part gets 0.9 / parts of the GPU memory.
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
@@ -61,7 +64,28 @@ train_part() {  # train_part RUN_DIR METHODS: train (or resume) one run director
   if [ -n "${EXPORT:-}" ]; then rm -rf "$R/export" && python3 -m sacla_jax export "$R"; fi
 }
 
-if [ -n "${SPLIT:-}" ]; then
+start_mps() {  # a private MPS daemon, checked by one JAX client; quit again on failure
+  command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control"; return 1; }
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  nvidia-cuda-mps-control -d || { echo "MPS daemon did not start"; return 1; }
+  if timeout 90 python3 -c "import jax, jax.numpy as jnp; print('MPS client ok', jnp.ones(4).sum(), jax.devices())"; then
+    return 0
+  fi
+  echo "MPS client test failed"; echo quit | nvidia-cuda-mps-control; return 1
+}
+
+# A split grid already on this (warm) machine resumes split; an unsplit one resumes unsplit.
+# (If MPS fails on a later call, a split grid still resumes split, time-sliced.)
+MODE=one
+if [ -n "${SPLIT:-}" ] && [ ! -f "/tmp/grid-$ENV/config.json" ]; then
+  if start_mps >> "$OUT/run.log" 2>&1; then
+    MODE=split; trap 'echo quit | nvidia-cuda-mps-control' EXIT
+  elif [ -f "/tmp/grid-$ENV-0/config.json" ]; then
+    MODE=split
+  fi
+fi
+if [ "$MODE" = split ]; then
   IFS='|' read -r -a PARTS <<< "$SPLIT"
   export XLA_PYTHON_CLIENT_MEM_FRACTION
   XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / ${#PARTS[@]}, 3))")
@@ -87,7 +111,7 @@ else
     # it (a call that only trains on, the next call resuming).
     [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
       python3 -m sacla_jax evaluate "$R"
-  } > "$OUT/run.log" 2>&1
+  } >> "$OUT/run.log" 2>&1
   for f in "${SMALL_FILES[@]}"; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 fi
 tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"

@@ -1,0 +1,30 @@
+#!/bin/bash
+# Turns what a grid.sh call with EXPORT=1 brought back into an evaluated, plotted run
+# directory on this machine:  bash experiments/gpu/ingest.sh D RUN
+# D is the call's files_at folder. An unsplit grid comes back as its small files plus
+# export.tar; a SPLIT grid as part-<i>.tar, each one run directory without checkpoints, which
+# are evaluated one by one from their exports and joined with `sacla-jax merge` into RUN.
+# Then: python -m experiments.paper --env ENV --report-only RUN --results ... --hardware ...
+set -euo pipefail
+D=$1; RUN=$2
+SACLA=${SACLA:-.venv/bin/sacla-jax}
+[ -e "$RUN" ] && { echo "ingest: $RUN exists; choose a new run directory" >&2; exit 2; }
+shopt -s nullglob
+parts=("$D"/part-*.tar)
+if [ ${#parts[@]} -eq 0 ]; then
+  [ -f "$D/export.tar" ] || { echo "ingest: $D has neither part-*.tar nor export.tar" >&2; exit 2; }
+  mkdir -p "$RUN"
+  for f in config.json runs.json summary.json metrics.jsonl; do [ -f "$D/$f" ] && cp "$D/$f" "$RUN/"; done
+  tar -xf "$D/export.tar" -C "$RUN"
+  "$SACLA" evaluate "$RUN"
+else
+  dirs=()
+  for t in "${parts[@]}"; do
+    p="$RUN.$(basename "$t" .tar)"  # RUN.part-0, ... beside RUN, kept: merge reads them
+    mkdir -p "$p" && tar -xf "$t" -C "$p"
+    "$SACLA" evaluate "$p"
+    dirs+=("$p")
+  done
+  "$SACLA" merge "$RUN" "${dirs[@]}"
+fi
+"$SACLA" plot "$RUN"

@@ -64,16 +64,7 @@ train_part() {  # train_part RUN_DIR METHODS: train (or resume) one run director
   if [ -n "${EXPORT:-}" ]; then rm -rf "$R/export" && python3 -m sacla_jax export "$R"; fi
 }
 
-start_mps() {  # a private MPS daemon, checked by one JAX client; quit again on failure
-  command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control"; return 1; }
-  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
-  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-  nvidia-cuda-mps-control -d || { echo "MPS daemon did not start"; return 1; }
-  if timeout 90 python3 -c "import jax, jax.numpy as jnp; print('MPS client ok', jnp.ones(4).sum(), jax.devices())"; then
-    return 0
-  fi
-  echo "MPS client test failed"; echo quit | nvidia-cuda-mps-control; return 1
-}
+source experiments/gpu/mps.sh  # start_mps
 
 # A split grid already on this (warm) machine resumes split; an unsplit one resumes unsplit.
 # (If MPS fails on a later call, a split grid still resumes split, time-sliced.)

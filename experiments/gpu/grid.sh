@@ -27,17 +27,20 @@
 #   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 EVAL_S=0 EXPORT=1               (call 3)
 # TRAIN_S=530 leaves the 600-s call room for the wheels, the stop's checkpoint and the copies.
 # Call 3's export.tar unpacked into a run directory with the returned files evaluates on any
-# machine (see README); drop EVAL_S=0 to evaluate on the GPU instead. Here, with D the call's
-# files_at folder:
-#   mkdir runs/fetch_gpu && cp D/{config,runs,summary}.json D/metrics.jsonl runs/fetch_gpu/
-#   tar -xf D/export.tar -C runs/fetch_gpu && sacla-jax evaluate runs/fetch_gpu && sacla-jax plot runs/fetch_gpu
+# machine (see README); drop EVAL_S=0 to evaluate on the GPU instead. Setting EXPORT=1 on every
+# call (about 15 s each) keeps what each call reached, in case the machine is lost before the
+# next. Here, with D the call's files_at folder:
+#   bash experiments/gpu/ingest.sh D runs/fetch_gpu     # evaluate (about 10 min here), plot
 #   python -m experiments.paper --env fetch_reach --report-only runs/fetch_gpu --results experiments/results/fetch_reach.md ...
+# If `bash experiments/gpu/mps_ab.sh` (one call, about 5 min) shows that 4 parts of 5 runs under
+# MPS step faster together than 20 runs in one process, add SPLIT="sac|sacla:0.5|sacla:1|polyc:0.5"
+# to every call (EVAL_S is then unused: ingest.sh evaluates each part and merges them).
 # Checkpoints need orbax-checkpoint and tensorstore among the wheels (.whl).
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
 # SPLIT="sac,sacla:0.5|sacla:1,polyc:0.5" trains the parts as separate processes side by side
-# on the one GPU, under CUDA MPS: a 20-run Fetch step is a long chain of small dependent kernels
-# that leaves most SMs idle, and MPS lets the parts' kernels run at the same time. Without MPS
+# on the one GPU, under CUDA MPS: a 20-run Fetch step is probably a long chain of small dependent
+# kernels that leaves most SMs idle, and MPS lets the parts' kernels run at the same time. Without MPS
 # the processes only time-slice the GPU, and as a step of 10 runs costs about what one of 20
 # does, splitting would halve the throughput: so when MPS does not start (or its client test
 # fails) the grid runs unsplit. Each part's small files and export come back as part-<i>.tar

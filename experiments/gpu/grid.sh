@@ -44,8 +44,8 @@
 # the processes only time-slice the GPU, and as a step of 10 runs costs about what one of 20
 # does, splitting would halve the throughput: so when MPS does not start (or its client test
 # fails) the grid runs unsplit. Each part's small files and export come back as part-<i>.tar
-# (the tool returns at most 8 files); join them here with `sacla-jax merge` after evaluating
-# each (see README). Every part gets 0.9 / parts of the GPU memory.
+# (the tool returns at most 8 files, so at most 6 parts); experiments/gpu/ingest.sh evaluates
+# each here and joins them with `sacla-jax merge`. Every part gets 0.9 / parts of the GPU memory.
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"

@@ -5,6 +5,8 @@
 # export.tar; a SPLIT grid as part-<i>.tar, each one run directory without checkpoints, which
 # are evaluated one by one from their exports and joined with `sacla-jax merge` into RUN.
 # Then: python -m experiments.paper --env ENV --report-only RUN --results ... --hardware ...
+# (For SPLIT parts, which trained at the same time, the report's wall time is their sum:
+# say in --hardware that the grid's own wall time was about the longest part's.)
 set -euo pipefail
 D=$1; RUN=$2
 SACLA=${SACLA:-.venv/bin/sacla-jax}

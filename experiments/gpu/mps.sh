@@ -6,9 +6,14 @@ start_mps() {  # a private MPS daemon, checked by one JAX client; quit again on 
   command -v nvidia-cuda-mps-control > /dev/null || { echo "no nvidia-cuda-mps-control"; return 1; }
   export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
   mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-  nvidia-cuda-mps-control -d || { echo "MPS daemon did not start"; return 1; }
-  if timeout 90 python3 -c "import jax, jax.numpy as jnp; print('MPS client ok', jnp.ones(4).sum(), jax.devices())"; then
-    return 0
+  if nvidia-cuda-mps-control -d; then
+    if timeout 90 python3 -c "import jax, jax.numpy as jnp; print('MPS client ok', jnp.ones(4).sum(), jax.devices())"; then
+      return 0
+    fi
+    echo "MPS client test failed"; echo quit | nvidia-cuda-mps-control
+  else
+    echo "MPS daemon did not start"
   fi
-  echo "MPS client test failed"; echo quit | nvidia-cuda-mps-control; return 1
+  # later processes must not look for the daemon
+  unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; return 1
 }

@@ -13,7 +13,8 @@ for p in manylinux_2_35 manylinux_2_34 manylinux_2_31 manylinux_2_28 manylinux_2
          manylinux_2_17 manylinux2014 manylinux_2_5 manylinux1; do
   PLATFORMS+=(--platform "${p}_x86_64")
 done
-# Versions tested with jax 0.11.2 on the device image (sessions 11-13).
+# Pinned: the versions run with jax 0.11.2 on the device image (sessions 11-12). Unpinned: small
+# pure-Python dependencies, taken at their newest.
 PKGS=(
   flax==0.12.8 optax==0.2.9 chex==0.1.92
   mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 brax==0.14.2

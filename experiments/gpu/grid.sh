@@ -19,33 +19,34 @@
 # about 15 s: the evaluation may then use all the time left.
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
-# A grid longer than one call (Fetch: 320k steps at about 258 steps/s for 20 runs with TF32 on
-# an H100, about 21 min) trains over several calls on the same warm machine: the run directory
+# A grid longer than one call (Fetch: 320k steps at 210-258 steps/s for 20 runs with TF32, about
+# 21-25 min) trains over several calls on the same warm machine: the run directory
 # (/tmp/grid-ENV) and the compile cache stay there between calls, and a call that finds the
-# run directory resumes it. Send the next call within the machine's 30 s warm period:
-#   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=100000 TRAIN_S=530 EVAL_S=0 TOTAL_S=585 (calls 1, 2)
-#   ENV=fetch_reach STEPS=320000 PRECISION=default TRAIN_S=480 EVAL_S=0 EXPORT=1               (call 3)
-# TRAIN_S=530 leaves the 600-s call room for the wheels, the stop's checkpoint and the copies.
-# Call 3's export.tar unpacked into a run directory with the returned files evaluates on any
-# machine (see README); drop EVAL_S=0 to evaluate on the GPU instead. Setting EXPORT=1 on every
-# call (about 15 s each) keeps what each call reached, in case the machine is lost before the
-# next. Here, with D the call's files_at folder:
+# run directory resumes it. Send the next call within the machine's 30 s warm period, each as
+#   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=1000000 TRAIN_S=500 EVAL_S=0 TOTAL_S=0 EXPORT=1
+# (lower TRAIN_S on the last call, to the device time left less about 90 s). EXPORT=1 on every
+# call (about 15 s) keeps what each call reached, in case the machine is lost before the next.
+# TRAIN_S=500 leaves the 600-s call room for the wheels, the stop's checkpoint (the 20 runs'
+# buffers, about 1 GB), the export and the copies; session 14's TRAIN_S=530 with a 60-s
+# evaluation ran past the limit. With D the call's files_at folder, here:
 #   bash experiments/gpu/ingest.sh D runs/fetch_gpu     # evaluate (about 10 min here), plot
 #   python -m experiments.paper --env fetch_reach --report-only runs/fetch_gpu --results experiments/results/fetch_reach.md ...
-# If `bash experiments/gpu/mps_ab.sh` (one call, about 5 min) shows that 4 parts of 5 runs under
-# MPS step faster together than 20 runs in one process, add SPLIT="sac|sacla:0.5|sacla:1|polyc:0.5"
-# to every call (EVAL_S is then unused: ingest.sh evaluates each part and merges them).
+# Session 14 (H200): the 20-run grid reached 97k steps in a cold call (TRAIN_S=530) and 82k more in
+# the next (TRAIN_S=390, compile cache warm), at least 183 and 210 steps/s. Whole-session device
+# time is 30 min with the start, so 320k fits only when the machine starts at once.
 # Checkpoints need orbax-checkpoint and tensorstore among the wheels (.whl).
 # A stop (SIGINT at TRAIN_S) always checkpoints, so CKPT only sets the in-between checkpoints,
 # each of which writes every run's full buffer.
 # SPLIT="sac,sacla:0.5|sacla:1,polyc:0.5" trains the parts as separate processes side by side
-# on the one GPU, under CUDA MPS: a 20-run Fetch step is probably a long chain of small dependent
-# kernels that leaves most SMs idle, and MPS lets the parts' kernels run at the same time. Without MPS
-# the processes only time-slice the GPU, and as a step of 10 runs costs about what one of 20
-# does, splitting would halve the throughput: so when MPS does not start (or its client test
-# fails) the grid runs unsplit. Each part's small files and export come back as part-<i>.tar
-# (the tool returns at most 8 files, so at most 6 parts); experiments/gpu/ingest.sh evaluates
-# each here and joins them with `sacla-jax merge`. Every part gets 0.9 / parts of the GPU memory.
+# on the one GPU, under CUDA MPS (unsplit when MPS does not start). MEASURED SLOWER, do not use
+# it for the grid: in session 14 on an H200, SPLIT="sac|sacla:0.5|sacla:1|polyc:0.5" (4 parts of 5
+# runs) reached 53k steps per part in a cold 520-s call, about 2,040 run-steps/s, where the
+# unsplit 20 runs reached 97k in the next cold 530-s call, about 3,660: the split ran at 0.56x.
+# Four 5-run programs do not fill the GPU better than one 20-run program. It is kept for
+# sweeps whose parts differ in shape. Each part's small files and export come back as
+# part-<i>.tar (the tool returns at most 8 files, so at most 6 parts);
+# experiments/gpu/ingest.sh evaluates each here and joins them with `sacla-jax merge`. Every
+# part gets 0.9 / parts of the GPU memory.
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
@@ -101,10 +102,15 @@ else
     set -x
     train_part "$R" "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}"
     [ -n "${EXPORT:-}" ] && tar -cf "$OUT/export.tar" -C "$R" export
-    # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S; 0 skips
-    # it (a call that only trains on, the next call resuming).
-    [ "${EVAL_S:-}" != 0 ] && timeout "${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS > 60 ? ${TOTAL_S:-585} - SECONDS : 60 ))}" \
-      python3 -m sacla_jax evaluate "$R"
+    # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S, and is
+    # skipped when under 60 s are left (an evaluation cut short returns nothing, and session
+    # 14's forced 60 s pushed a call past its limit); 0 skips it (a call that only trains on).
+    EVAL=${EVAL_S:-$(( ${TOTAL_S:-585} - SECONDS ))}
+    if [ "$EVAL" -ge 60 ] || { [ -n "${EVAL_S:-}" ] && [ "$EVAL_S" != 0 ]; }; then
+      timeout "$EVAL" python3 -m sacla_jax evaluate "$R"
+    else
+      echo "evaluation skipped (EVAL_S=${EVAL_S:-unset}, $EVAL s left before TOTAL_S)"
+    fi
   } >> "$OUT/run.log" 2>&1
   for f in "${SMALL_FILES[@]}"; do cp "$R/$f" "$OUT/" 2>/dev/null; done
 fi

@@ -1,4 +1,4 @@
-# Sourced by grid.sh and mps_ab.sh: start_mps starts a private CUDA MPS daemon (so the kernels
+# Sourced by grid.sh (SPLIT): start_mps starts a private CUDA MPS daemon (so the kernels
 # of several processes can run on the GPU at the same time, where without it they time-slice)
 # and checks it with one JAX client; on failure it quits the daemon again and returns 1.
 # Stop it with: echo quit | nvidia-cuda-mps-control

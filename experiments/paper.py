@@ -86,9 +86,16 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
     config = json.loads((run_dir / "config.json").read_text())
     full_length = roa["step"] == grid_config(env, None).total_steps
     runs = len(config["methods"]) * config["seeds"]
-    timing = (f"training wall time {summary['wall_s'] / 60:.1f} min for all {summary['runs']} runs in one program"
-              if summary else f"training stopped at its time limit at step {roa['step']:,} of "
-              f"{config['total_steps']:,} (no summary.json), all {runs} runs in one program")
+    from sacla_jax.segments import describe, read_segments
+
+    segments = read_segments(run_dir)  # [] for run directories older than segments.jsonl
+    if summary:
+        took = describe(summary["segments"]) if summary.get("segments") else f"{summary['wall_s'] / 60:.1f} min"
+        timing = f"training wall time {took}; all {summary['runs']} runs in one program"
+    else:
+        took = f", after {describe(segments)} of training" if segments else ""
+        timing = (f"training stopped at its time limit at step {roa['step']:,} of {config['total_steps']:,} "
+                  f"(no summary.json){took}; all {runs} runs in one program")
     merged_path = run_dir / "merged_from.json"
     if merged_path.is_file():  # `sacla-jax merge` joined parts trained as separate programs
         programs = len(json.loads(merged_path.read_text())["inputs"])

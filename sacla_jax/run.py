@@ -25,6 +25,7 @@ import numpy as np
 
 from sacla_jax.checkpoint import latest_step, restore_state, save_state, write_json_atomic
 from sacla_jax.config import Config, ConfigError
+from sacla_jax.segments import SegmentsError, append_segment, describe, read_segments, segment_record
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
 
 
@@ -217,6 +218,10 @@ def train(
         raise ConfigError("config: give a configuration, or resume an existing run")
     out = Path(out)
     config = prepare_run_dir(out, config, resume, overwrite)
+    try:  # read now: a corrupt timing log must stop the run before, not after, training
+        read_segments(out)
+    except SegmentsError as err:
+        raise RunDirError(str(err)) from None
     enable_compile_cache()
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
 
@@ -243,10 +248,13 @@ def train(
         + (f", XLA options {dict(trainer.compiler_options)}" if trainer.compiler_options else "")
         + "; compiling the training step first (tens of seconds on a CPU)..."
     )
-    t_start = time.perf_counter()
+    t_start, start_step = time.perf_counter(), step
     with _StopFlag() as stop:
-        step, rows = _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop)
+        step, rows, steady = _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop)
     wall = time.perf_counter() - t_start
+    segment = segment_record(start_step, step, wall, steady, len(runs), step >= config.total_steps,
+                             trainer.mesh.devices.flatten())
+    segments = append_segment(out, segment)
     failed = [
         {"run": info["run"], "method": info["method"], "seed": info["seed"], "step": row["failed_step"],
          "quantity": row["failed_quantity"]}
@@ -259,30 +267,42 @@ def train(
         "failed_runs": failed,
         "steps": step,
         "runs": len(runs),
-        "wall_s": wall,
+        # every training process of this run directory, resumes and redone work included
+        "wall_s": float(sum(s["wall_s"] for s in segments)),
+        "segments": segments,
         "final": [{**info, **row} for info, row in zip(runs, rows, strict=False)],
     }
     if step < config.total_steps:
-        log(f"interrupted at step {step}: checkpoint saved; continue with --resume {out}")
+        log(f"interrupted at step {step} ({_segment_line(segment)}): checkpoint saved; "
+            f"continue with --resume {out}")
         return {**summary, "interrupted": True}
     write_json_atomic(out / "summary.json", summary)
-    log(f"done: {step} steps x {len(runs)} run(s) in {_hms(wall)}; run directory {out}")
+    log(f"done: {step} steps x {len(runs)} run(s) in {_hms(wall)} ({_segment_line(segment)}"
+        + (f"; {describe(segments)} in all" if len(segments) > 1 else "") + f"); run directory {out}")
     return summary
 
 
+def _segment_line(segment: dict) -> str:
+    rate = segment["run_steps_per_s_after_first_chunk"]
+    done = segment["to_step"] - segment["from_step"]
+    return f"{done} steps in {_hms(segment['wall_s'])}" + (f", {rate:,.0f} run-steps/s after compile" if rate else "")
+
+
 def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
-    """Chunks of log_every steps until done or stopped; returns (step, last rows)."""
+    """Chunks of log_every steps until done or stopped; returns (step, last rows, steady),
+    steady = (steps, seconds) after the first chunk, whose time holds the compilation."""
     evaluate = _make_eval(config, trainer)
     bar = Progress(config.total_steps, step, progress)
     board = _TensorBoard(out, runs, tensorboard)
-    rows = []
+    rows, first = [], None
     metrics_file = (out / "metrics.jsonl").open("a")
     try:
         while step < config.total_steps:
             n = min(config.log_every, config.total_steps - step)
             state, metrics = trainer.run_chunk(state, n)
-            rows = summarize_chunk(metrics, step + n >= config.learning_starts, len(runs))
+            rows = summarize_chunk(metrics, step + n >= config.learning_starts, len(runs))  # waits for the chunk
             step += n
+            first = first or (step, time.perf_counter())
             _mark_failures(rows, state)
             if evaluate is not None and (step % config.eval_every < n or step == config.total_steps):
                 for row, roa in zip(rows, evaluate(state, step), strict=True):
@@ -300,7 +320,8 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
         metrics_file.close()
         board.close()
         bar.close()
-    return step, rows
+    steady = (step - first[0], time.perf_counter() - first[1]) if first and step > first[0] else None
+    return step, rows, steady
 
 
 def compile_cache_folder(environ=None) -> Path | None:

@@ -526,3 +526,29 @@ def test_refuses_parts_whose_wm_draws_were_keyed_differently(tmp_path):
     _edit_json(b / "roa.json", lambda d: d.update(wm_draws=WM_DRAWS))
     merge_dirs(tmp_path / "out", [a, b])
     assert json.loads((tmp_path / "out" / "roa.json").read_text())["wm_draws"] == WM_DRAWS
+
+
+def test_paper_report_gives_the_training_time_of_every_segment(tmp_path):
+    # A run trained over two processes (stopped by a time limit, then resumed): the report
+    # states the whole training time and the last rate, from segments.jsonl or summary.json.
+    from experiments.paper import write_report
+    from sacla_jax.segments import append_segment
+
+    run = fake_run(tmp_path / "grid")
+    report = lambda: write_report("pendulum", run, tmp_path / "r.md", "cmd", "cpu")
+    (run / "summary.json").unlink()
+    base = {"runs": 8, "platform": "gpu", "device_kind": "H200", "devices": 1, "ended": "2026-12-15T16:00:00Z"}
+    rate = lambda r: {"steps_per_s_after_first_chunk": r / 8, "run_steps_per_s_after_first_chunk": r}
+    append_segment(run, {**base, "from_step": 0, "to_step": 100, "wall_s": 90.0, "finished": False, **rate(16.0)})
+    assert ("(no summary.json), after 1.5 min (16 run-steps/s after compile) of training; "
+            "all 8 runs in one program") in report()
+    segments = append_segment(run, {**base, "from_step": 100, "to_step": 300, "wall_s": 60.0, "finished": True,
+                                    **rate(4208.0)})
+    assert ("after 2.5 min in 2 training processes (resumed from checkpoints; the last at 4,208 run-steps/s "
+            "after compile) of training") in report()
+    (run / "summary.json").write_text(json.dumps({"runs": 8, "wall_s": 150.0, "segments": segments, "steps": 300}))
+    assert ("training wall time 2.5 min in 2 training processes (resumed from checkpoints; the last at 4,208 "
+            "run-steps/s after compile); all 8 runs in one program") in report()
+    segments[-1]["run_steps_per_s_after_first_chunk"] = None  # its process ran one chunk only
+    (run / "summary.json").write_text(json.dumps({"runs": 8, "wall_s": 150.0, "segments": segments, "steps": 300}))
+    assert "training wall time 2.5 min in 2 training processes (resumed from checkpoints); all 8" in report()

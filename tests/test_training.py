@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sacla_jax.checkpoint import latest_step
 from sacla_jax.config import preset
 from sacla_jax.run import train
+from sacla_jax.segments import read_segments
 from sacla_jax.trainer import make_train, run_keys
 from tests.conftest import TINY
 
@@ -47,6 +49,17 @@ def test_run_directory_contents(tiny_run):
         assert all(np.isfinite(r[key]) for r in rows), key
     assert (tiny_run / "summary.json").is_file() and (tiny_run / "config.json").is_file()
     assert sorted(p.name for p in (tiny_run / "checkpoints").iterdir() if p.name.isdigit()) == ["150", "300"]
+    # the timing lives in segments.jsonl, not in metrics.jsonl (which must stay byte-reproducible)
+    assert not any("wall" in key or "time" in key for key in rows[0])
+    (segment,) = read_segments(tiny_run)
+    assert (segment["from_step"], segment["to_step"], segment["runs"], segment["finished"]) == (0, 300, 4, True)
+    assert segment["platform"] == jax.devices()[0].platform and segment["devices"] >= 1
+    # two chunks of 150: the rate is the second's, compile excluded, and it is per run x 4 runs
+    assert 0 < segment["steps_per_s_after_first_chunk"] < 150 / 1e-3
+    assert segment["run_steps_per_s_after_first_chunk"] == pytest.approx(4 * segment["steps_per_s_after_first_chunk"])
+    assert segment["wall_s"] > 150 / segment["steps_per_s_after_first_chunk"]  # the first chunk took time too
+    summary = json.loads((tiny_run / "summary.json").read_text())
+    assert summary["wall_s"] == segment["wall_s"] and summary["segments"] == [segment]
 
 
 def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
@@ -58,6 +71,30 @@ def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     (copy / "summary.json").unlink()
     train(None, copy, resume=True, **quiet)
     assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+    # both training processes are on record, and the summary's wall time is their sum
+    first, second = read_segments(copy)
+    assert first == read_segments(tiny_run)[0]
+    assert (second["from_step"], second["to_step"], second["finished"]) == (150, 300, True)
+    assert second["steps_per_s_after_first_chunk"] is None  # one chunk only: nothing after compile
+    summary = json.loads((copy / "summary.json").read_text())
+    assert summary["wall_s"] == pytest.approx(first["wall_s"] + second["wall_s"])
+    assert summary["segments"] == [first, second]
+
+
+@pytest.mark.parametrize("garbage", ["not json\n", '{"from_step": 0}\n'], ids=["not-json", "missing-fields"])
+def test_corrupt_segments_file_stops_resume_before_training(tiny_run, tmp_path, garbage):
+    from sacla_jax.run import RunDirError
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    shutil.rmtree(copy / "checkpoints" / "300")
+    (copy / "summary.json").unlink()
+    (copy / "segments.jsonl").write_text(garbage)
+    metrics = (copy / "metrics.jsonl").read_text()
+    with pytest.raises(RunDirError, match=r"segments\.jsonl: line 1 (is not JSON|lacks to_step, wall_s, finished)"):
+        train(None, copy, resume=True, **quiet)
+    assert (copy / "metrics.jsonl").read_text() == metrics  # nothing trained, nothing truncated
+    assert latest_step(copy / "checkpoints") == 150
 
 
 def test_resume_before_the_first_checkpoint_starts_over(tiny_run, tmp_path):

@@ -2,8 +2,9 @@
 # The paper grid on one GPU through the device tool, from the repo root:
 #   run(command="bash experiments/gpu/grid.sh", carry=[".whl"])
 # Trains 4 methods x 5 seeds in one program, evaluates, and returns the small files of the
-# run directory (not the checkpoints); `sacla-jax plot` and `python -m experiments.paper
-# --report-only` then run on the CPU. Training gets TRAIN_S seconds: at the limit it is sent
+# run directory (not the checkpoints) as run.tgz (with export/ when EXPORT=1); unpacked into
+# a run directory here (experiments/gpu/ingest.sh does it), `sacla-jax plot` and
+# `python -m experiments.paper --report-only` then run on the CPU. Training gets TRAIN_S seconds: at the limit it is sent
 # SIGINT, finishes the chunk in flight, checkpoints, and the evaluation uses that
 # checkpoint (the report then states the step reached). What time is left after the
 # evaluation goes to the pendulum bench rows for 320 and 1 runs.
@@ -52,7 +53,7 @@ export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
 [ -f .xla_cache.tar ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE"
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
-SMALL_FILES=(config.json runs.json summary.json metrics.jsonl roa.json roa_points.npz)
+SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa.json roa_points.npz)
 
 train_part() {  # train_part RUN_DIR METHODS: train (or resume) one run directory
   local R=$1 TRAIN
@@ -101,7 +102,6 @@ else
   {
     set -x
     train_part "$R" "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}"
-    [ -n "${EXPORT:-}" ] && tar -cf "$OUT/export.tar" -C "$R" export
     # EVAL_S caps the evaluation; unset, it may use all the time left before TOTAL_S, and is
     # skipped when under 60 s are left (an evaluation cut short returns nothing, and session
     # 14's forced 60 s pushed a call past its limit); 0 skips it (a call that only trains on).
@@ -112,7 +112,12 @@ else
       echo "evaluation skipped (EVAL_S=${EVAL_S:-unset}, $EVAL s left before TOTAL_S)"
     fi
   } >> "$OUT/run.log" 2>&1
-  for f in "${SMALL_FILES[@]}"; do cp "$R/$f" "$OUT/" 2>/dev/null; done
+  # One archive, so that the tool's 8-file limit never drops a file: the small files and the
+  # export. roa_points.npz comes back beside it when under 16 MiB (Fetch's 20 runs: 40 MB).
+  names=()
+  for f in "${SMALL_FILES[@]}" export; do [ -e "$R/$f" ] && [ "$f" != roa_points.npz ] && names+=("$f"); done
+  tar -czf "$OUT/run.tgz" -C "$R" "${names[@]}"
+  [ -f "$R/roa_points.npz" ] && [ "$(stat -c %s "$R/roa_points.npz")" -lt 16000000 ] && cp "$R/roa_points.npz" "$OUT/"
 fi
 tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
 LEFT=$((${TOTAL_S:-585} - SECONDS))

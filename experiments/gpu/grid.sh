@@ -20,8 +20,10 @@
 # about 15 s: the evaluation may then use all the time left.
 # BENCH (bench arguments) and BENCH_XLA (XLA_FLAGS) choose the bench rows run in the time left
 # before TOTAL_S seconds (default 585; lower it when less device time is left).
-# A grid longer than one call (Fetch: 320k steps at 210-258 steps/s for 20 runs with TF32, about
-# 21-25 min) trains over several calls on the same warm machine: the run directory
+# A grid longer than one call is better trained by experiments/gpu/detached.sh: one training
+# process that outlives the calls, so it compiles once and never resumes. grid.sh can do it
+# too (Fetch: 320k steps at 210-258 steps/s for 20 runs with TF32, about 21-25 min) over
+# several calls on the same warm machine: the run directory
 # (/tmp/grid-ENV) and the compile cache stay there between calls, and a call that finds the
 # run directory resumes it. Send the next call within the machine's 30 s warm period, each as
 #   ENV=fetch_reach STEPS=320000 PRECISION=default CKPT=1000000 TRAIN_S=500 EVAL_S=0 TOTAL_S=0 EXPORT=1

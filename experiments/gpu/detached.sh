@@ -1,0 +1,83 @@
+#!/bin/bash
+# The paper grid trained by ONE process that outlives the device calls, from the repo root:
+#   run(command="ENV=fetch_reach STEPS=320000 PRECISION=default bash experiments/gpu/detached.sh",
+#       carry=[".whl"], timeout_s=600)
+# repeated back to back (within the machine's 30-s warm period) until it reports "finished".
+# The device tool kills what a command leaves running, except a process that started its own
+# session (setsid) and runs as root: that one runs on until the machine goes back. So the first
+# call starts `sacla-jax train` under setsid, and every call (the first too) only watches it for
+# WAIT_S seconds and returns what it reached. Unlike grid.sh's one training process per call,
+# it compiles once, and checkpoints, resumes and exports only when asked: about 100-150 s
+# of device time that grid.sh's three Fetch calls spend on those go to training instead.
+#
+# Every call returns run.log (the training log's tail and the step reached) and, with
+# EXPORT=1 or once training has ended, run.tgz: the small files and export/ of the latest
+# checkpoint, which experiments/gpu/ingest.sh D RUN evaluates and plots here. While training
+# runs, the export is made on the CPU (JAX_PLATFORMS=cpu, so it takes no GPU memory) from the
+# latest checkpoint, every CKPT steps (default 40000; each writes the runs' buffers, about 1 GB
+# for 20 Fetch runs). STOP=1 sends SIGINT: training finishes its chunk, checkpoints and
+# exits, and that checkpoint is exported. Use it on the last call that device time allows,
+# with WAIT_S lowered to that time less about 120 s.
+# ENV, STEPS, PRECISION, SETS, METHODS, CKPT, WAIT_S (default 480), EXPORT, STOP override.
+# WAIT_S=480 leaves a 600-s call room for the wheels (first call) and the CPU export (the
+# 20 Fetch runs' 1-GB checkpoint), which do not pause the training.
+# Fetch, 320k steps, 20 runs at 210-258 steps/s with TF32: about 21-25 min of training, which
+# fits a session's 30 device-minutes in three calls when the machine starts at once:
+#   ENV=fetch_reach STEPS=320000 PRECISION=default EXPORT=1 bash experiments/gpu/detached.sh
+source experiments/gpu/setup.sh
+export SACLA_JAX_CACHE=/tmp/xla_cache
+mkdir -p "$SACLA_JAX_CACHE"
+[ -f .xla_cache.tar ] && [ ! -f "$SACLA_JAX_CACHE/.unpacked" ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE" \
+  && touch "$SACLA_JAX_CACHE/.unpacked"
+ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
+R=/tmp/grid-$ENV; PID=$R.pid; LOG=$R.log
+SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa.json)
+alive() { [ -f "$PID" ] && kill -0 "$(cat "$PID")" 2>/dev/null; }
+# The trainer appends to metrics.jsonl as these read it: use its complete lines only.
+complete_lines() { python3 -c "import sys; b = open(sys.argv[1], 'rb').read(); sys.stdout.buffer.write(b[:b.rfind(b'\n') + 1])" "$1"; }
+reached() { [ -f "$R/metrics.jsonl" ] && complete_lines "$R/metrics.jsonl" | tail -n 1 | python3 -c "import json,sys; print(json.load(sys.stdin)['step'])" || echo 0; }
+
+if ! alive && [ ! -f "$R/summary.json" ]; then
+  if [ -f "$R/config.json" ]; then  # a training process of this machine ended without finishing
+    TRAIN=(--resume "$R")
+  else
+    TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
+           --out "$R" --set checkpoint_every="${CKPT:-40000}" --set matmul_precision="$PRECISION" $SETS)
+  fi
+  # Its own session, and no descriptor of this call's: the call can return while it runs.
+  setsid nohup python3 -m sacla_jax train --no-progress "${TRAIN[@]}" >> "$LOG" 2>&1 < /dev/null &
+  echo $! > "$PID"
+  echo "started: python3 -m sacla_jax train --no-progress ${TRAIN[*]} (pid $!)" >> "$LOG"
+fi
+
+WAIT_S=${WAIT_S:-480}
+while alive && [ "$SECONDS" -lt "$WAIT_S" ]; do sleep 3; done
+if alive && [ -n "${STOP:-}" ]; then
+  kill -INT "$(cat "$PID")"
+  while alive; do sleep 1; done
+fi
+
+if alive; then
+  STATE="running, at step $(reached) of $STEPS after ${SECONDS} s of this call"
+  EXPORT_ENV=(env JAX_PLATFORMS=cpu)  # the GPU is the trainer's
+else
+  STATE="ended at step $(reached) of $STEPS"; [ -f "$R/summary.json" ] && STATE="finished ($STATE)"
+  EXPORT_ENV=(env)
+fi
+if [ -n "${EXPORT:-}" ] || ! alive; then
+  if [ -d "$R/checkpoints" ]; then
+    rm -rf "$R/export.new" && "${EXPORT_ENV[@]}" python3 -m sacla_jax export "$R" --out "$R/export.new" >> "$LOG" 2>&1 \
+      && rm -rf "$R/export" && mv "$R/export.new" "$R/export"
+  fi
+  SNAP=$R.snap; rm -rf "$SNAP" && mkdir -p "$SNAP"
+  for f in "${SMALL_FILES[@]}"; do  # the .json files are written whole, through a rename
+    [ -f "$R/$f" ] || continue
+    case $f in *.jsonl) complete_lines "$R/$f" > "$SNAP/$f" ;; *) cp "$R/$f" "$SNAP/" ;; esac
+  done
+  [ -d "$R/export" ] && cp -r "$R/export" "$SNAP/"
+  tar -czf "$OUT/run.tgz" -C "$SNAP" .
+fi
+tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
+{ grep -v -e warp -e '^warning' "$LOG" | tail -n 40; echo "== $STATE"; cat "$OUT/gpu.txt"; } > "$OUT/run.log"
+rm -f "$OUT/gpu.txt"
+echo "$STATE"

@@ -12,9 +12,9 @@
 #
 # Every call returns run.log (the training log's tail and the step reached) and, with
 # EXPORT=1 or once training has ended, run.tgz: the small files and export/ of the latest
-# checkpoint, which experiments/gpu/ingest.sh D RUN evaluates and plots here. While training
-# runs, the export is made on the CPU (JAX_PLATFORMS=cpu, so it takes no GPU memory) from the
-# latest checkpoint, every CKPT steps (default 40000; each writes the runs' buffers, about 1 GB
+# checkpoint, which experiments/gpu/ingest.sh D RUN evaluates and plots here. The export is
+# made on the CPU (JAX_PLATFORMS=cpu, so it takes no GPU memory) from the latest checkpoint,
+# written every CKPT steps (default 40000; each writes the runs' buffers, about 1 GB
 # for 20 Fetch runs). STOP=1 sends SIGINT: training finishes its chunk, checkpoints and
 # exits, and that checkpoint is exported. Use it on the last call that device time allows,
 # with WAIT_S lowered to that time less about 120 s.
@@ -24,6 +24,9 @@
 # Fetch, 320k steps, 20 runs at 210-258 steps/s with TF32: about 21-25 min of training, which
 # fits a session's 30 device-minutes in three calls when the machine starts at once:
 #   ENV=fetch_reach STEPS=320000 PRECISION=default EXPORT=1 bash experiments/gpu/detached.sh
+# Each call's processes but the trainer take 10% of the GPU memory at most (setup.sh's
+# device probe, while the trainer holds its default 75%); exports run on the CPU.
+export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
 mkdir -p "$SACLA_JAX_CACHE"
@@ -32,7 +35,8 @@ mkdir -p "$SACLA_JAX_CACHE"
 ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
 R=/tmp/grid-$ENV; PID=$R.pid; LOG=$R.log
 SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa.json)
-alive() { [ -f "$PID" ] && kill -0 "$(cat "$PID")" 2>/dev/null; }
+# Running, and not a zombie: a trainer this call started stays its unreaped child after exiting.
+alive() { [ -f "$PID" ] && [ -r "/proc/$(cat "$PID")/stat" ] && [ "$(cut -d' ' -f3 "/proc/$(cat "$PID")/stat")" != Z ]; }
 # The trainer appends to metrics.jsonl as these read it: use its complete lines only.
 complete_lines() { python3 -c "import sys; b = open(sys.argv[1], 'rb').read(); sys.stdout.buffer.write(b[:b.rfind(b'\n') + 1])" "$1"; }
 reached() { [ -f "$R/metrics.jsonl" ] && complete_lines "$R/metrics.jsonl" | tail -n 1 | python3 -c "import json,sys; print(json.load(sys.stdin)['step'])" || echo 0; }
@@ -44,8 +48,10 @@ if ! alive && [ ! -f "$R/summary.json" ]; then
     TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
            --out "$R" --set checkpoint_every="${CKPT:-40000}" --set matmul_precision="$PRECISION" $SETS)
   fi
-  # Its own session, and no descriptor of this call's: the call can return while it runs.
-  setsid nohup python3 -m sacla_jax train --no-progress "${TRAIN[@]}" >> "$LOG" 2>&1 < /dev/null &
+  # Its own session (os.setsid, as setsid(1) may be missing from the image), and no descriptor
+  # of this call's: the call can return while it runs.
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.75 python3 -c 'import os, sys; os.setsid(); os.execvp(sys.argv[1], sys.argv[1:])' \
+    python3 -m sacla_jax train --no-progress "${TRAIN[@]}" >> "$LOG" 2>&1 < /dev/null &
   echo $! > "$PID"
   echo "started: python3 -m sacla_jax train --no-progress ${TRAIN[*]} (pid $!)" >> "$LOG"
 fi
@@ -59,14 +65,12 @@ fi
 
 if alive; then
   STATE="running, at step $(reached) of $STEPS after ${SECONDS} s of this call"
-  EXPORT_ENV=(env JAX_PLATFORMS=cpu)  # the GPU is the trainer's
 else
   STATE="ended at step $(reached) of $STEPS"; [ -f "$R/summary.json" ] && STATE="finished ($STATE)"
-  EXPORT_ENV=(env)
 fi
 if [ -n "${EXPORT:-}" ] || ! alive; then
   if [ -d "$R/checkpoints" ]; then
-    rm -rf "$R/export.new" && "${EXPORT_ENV[@]}" python3 -m sacla_jax export "$R" --out "$R/export.new" >> "$LOG" 2>&1 \
+    rm -rf "$R/export.new" && JAX_PLATFORMS=cpu python3 -m sacla_jax export "$R" --out "$R/export.new" >> "$LOG" 2>&1 \
       && rm -rf "$R/export" && mv "$R/export.new" "$R/export"
   fi
   SNAP=$R.snap; rm -rf "$SNAP" && mkdir -p "$SNAP"

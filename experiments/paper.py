@@ -181,8 +181,24 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
     figures = results.parent / f"{results.stem}_figures"
     if (run_dir / "figures").is_dir():
         shutil.rmtree(figures, ignore_errors=True)
-        shutil.copytree(run_dir / "figures", figures)
+        copy_figures(run_dir / "figures", figures)
     return text
+
+
+def copy_figures(src: Path, dst: Path) -> None:
+    """The run's figures beside the report, PNGs as 256-colour palette images: a third of
+    matplotlib's RGBA size and alike to the eye. The repository's working tree travels to
+    the GPU machine beside the wheels, within 64 MiB, and these figures are most of it."""
+    from PIL import Image
+
+    dst.mkdir(parents=True)
+    for path in sorted(src.iterdir()):
+        if path.suffix == ".png":
+            with Image.open(path) as image:
+                palette = image.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT)
+            palette.save(dst / path.name, optimize=True)
+        elif path.is_file():
+            shutil.copy2(path, dst / path.name)
 
 
 def main(argv=None) -> int:

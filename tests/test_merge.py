@@ -552,3 +552,33 @@ def test_paper_report_gives_the_training_time_of_every_segment(tmp_path):
     segments[-1]["run_steps_per_s_after_first_chunk"] = None  # its process ran one chunk only
     (run / "summary.json").write_text(json.dumps({"runs": 8, "wall_s": 150.0, "segments": segments, "steps": 300}))
     assert "training wall time 2.5 min in 2 training processes (resumed from checkpoints); all 8" in report()
+
+
+def test_paper_report_copies_figures_as_small_palette_pngs(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    from experiments.paper import copy_figures
+
+    src = tmp_path / "figures"
+    src.mkdir()
+    fig, ax = plt.subplots(figsize=(3.2, 2.4), dpi=200)
+    t = np.linspace(0, 6, 400)
+    for k in range(4):
+        ax.plot(t, np.sin(t + k), label=f"run {k}")
+        ax.fill_between(t, np.sin(t + k) - 0.2, np.sin(t + k) + 0.2, alpha=0.2)
+    ax.legend()
+    fig.savefig(src / "curve.png")
+    plt.close(fig)
+    (src / "notes.txt").write_text("kept as is")
+    copy_figures(src, tmp_path / "out")
+    original = np.asarray(Image.open(src / "curve.png").convert("RGB"), dtype=float)
+    copied = Image.open(tmp_path / "out" / "curve.png")
+    assert copied.mode == "P" and copied.size == Image.open(src / "curve.png").size
+    diff = np.abs(np.asarray(copied.convert("RGB"), dtype=float) - original)
+    assert diff.mean() < 1.0 and np.quantile(diff, 0.999) < 24  # alike to the eye, pixel by pixel
+    assert (tmp_path / "out" / "curve.png").stat().st_size < 0.6 * (src / "curve.png").stat().st_size
+    assert (tmp_path / "out" / "notes.txt").read_text() == "kept as is"

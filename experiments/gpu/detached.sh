@@ -1,7 +1,7 @@
 #!/bin/bash
 # The paper grid trained by ONE process that outlives the device calls, from the repo root:
-#   run(command="ENV=fetch_reach STEPS=320000 PRECISION=default bash experiments/gpu/detached.sh",
-#       carry=[".whl"], timeout_s=600)
+#   run(command="ENV=fetch_reach STEPS=320000 PRECISION=default EXPORT=1 bash experiments/gpu/detached.sh",
+#       carry=[".whl", ".xla_cache.tar"], timeout_s=600)
 # repeated back to back (within the machine's 30-s warm period) until it reports "finished".
 # The device tool kills what a command leaves running, except a process that started its own
 # session (setsid) and runs as root: that one runs on until the machine goes back. So the first
@@ -22,8 +22,11 @@
 # WAIT_S=480 leaves a 600-s call room for the wheels (first call) and the CPU export (the
 # 20 Fetch runs' 1-GB checkpoint), which do not pause the training.
 # Fetch, 320k steps, 20 runs at 210-258 steps/s with TF32: about 21-25 min of training, which
-# fits a session's 30 device-minutes in three calls when the machine starts at once:
-#   ENV=fetch_reach STEPS=320000 PRECISION=default EXPORT=1 bash experiments/gpu/detached.sh
+# fits a session's 30 device-minutes in three calls when the machine starts at once.
+# .xla_cache.tar (git-ignored; each call returns xla_cache.tar, save it under that name) holds
+# compiled programs: carried, a machine of the same GPU kind and jax version skips compiling.
+# Session 14's, of the 20-run Fetch grid on an H200, is 10.6 MB: with the wheels (47 MB) and
+# the working tree (7.5 MB) it is just within the 64 MiB that travel.
 # Each call's processes but the trainer take 10% of the GPU memory at most (setup.sh's
 # device probe, while the trainer holds its default 75%); exports run on the CPU.
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1

@@ -70,14 +70,11 @@ def append_segment(run_dir: Path, segment: dict) -> list[dict]:
 
 def describe(segments: list[dict]) -> str:
     """E.g. '12.5 min in 2 training processes (resumed from checkpoints; the last at 4,205
-    run-steps/s after compile)'."""
-    total = sum(s["wall_s"] for s in segments)
+    run-steps/s after compile)', or '3.5 min (155 run-steps/s after compile)' for one."""
+    minutes = f"{sum(s['wall_s'] for s in segments) / 60:.1f} min"
     rate = segments[-1].get("run_steps_per_s_after_first_chunk")
-    notes = [f"{len(segments)} training processes (resumed from checkpoints"] if len(segments) > 1 else []
-    if rate:
-        notes.append(("the last at " if notes else "") + f"{rate:,.0f} run-steps/s after compile")
-    if len(notes) == 2:
-        return f"{total / 60:.1f} min in {notes[0]}; {notes[1]})"
-    if notes and len(segments) > 1:
-        return f"{total / 60:.1f} min in {notes[0]})"
-    return f"{total / 60:.1f} min" + (f" ({notes[0]})" if notes else "")
+    rate_text = f"{rate:,.0f} run-steps/s after compile" if rate else ""
+    if len(segments) == 1:
+        return minutes + (f" ({rate_text})" if rate_text else "")
+    resumed = f"{minutes} in {len(segments)} training processes (resumed from checkpoints"
+    return resumed + (f"; the last at {rate_text})" if rate_text else ")")

@@ -4,10 +4,10 @@
 # Trains 4 methods x 5 seeds in one program, evaluates, and returns the small files of the
 # run directory (not the checkpoints) as run.tgz (with export/ when EXPORT=1); unpacked into
 # a run directory here (experiments/gpu/ingest.sh does it), `sacla-jax plot` and
-# `python -m experiments.paper --report-only` then run on the CPU. Training gets TRAIN_S seconds: at the limit it is sent
-# SIGINT, finishes the chunk in flight, checkpoints, and the evaluation uses that
-# checkpoint (the report then states the step reached). What time is left after the
-# evaluation goes to the pendulum bench rows for 320 and 1 runs.
+# `python -m experiments.paper --report-only` then run on the CPU. Training gets TRAIN_S
+# seconds: at the limit it is sent SIGINT, finishes the chunk in flight, checkpoints, and the
+# evaluation uses that checkpoint (the report then states the step reached). What time is
+# left after the evaluation goes to the pendulum bench rows for 320 and 1 runs.
 # ENV, STEPS, PRECISION, SETS, TRAIN_S, EVAL_S and METHODS override. A run's key depends
 # only on its seed, so the grid can be split by METHODS over several calls (each within the
 # 10-minute limit) and joined afterwards with `sacla-jax merge`: the runs are the same.

@@ -52,11 +52,19 @@ if ! alive && [ ! -f "$R/summary.json" ]; then
            --out "$R" --set checkpoint_every="${CKPT:-40000}" --set matmul_precision="$PRECISION" $SETS)
   fi
   # Its own session (os.setsid, as setsid(1) may be missing from the image), and no descriptor
-  # of this call's: the call can return while it runs.
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.75 python3 -c 'import os, sys; os.setsid(); os.execvp(sys.argv[1], sys.argv[1:])' \
-    python3 -m sacla_jax train --no-progress "${TRAIN[@]}" >> "$LOG" 2>&1 < /dev/null &
-  echo $! > "$PID"
-  echo "started: python3 -m sacla_jax train --no-progress ${TRAIN[*]} (pid $!)" >> "$LOG"
+  # of this call's: the call can return while it runs. A process group leader (a shell with
+  # job control makes every job one) cannot start a session, so it forks first; the process
+  # that runs the trainer writes its own PID.
+  rm -f "$PID"
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.75 python3 -c '
+import os, sys
+if os.getpid() == os.getpgrp() and os.fork():
+    os._exit(0)
+os.setsid()
+open(sys.argv[1], "w").write(str(os.getpid()))
+os.execvp(sys.argv[2], sys.argv[2:])' "$PID" python3 -m sacla_jax train --no-progress "${TRAIN[@]}" >> "$LOG" 2>&1 < /dev/null &
+  for _ in $(seq 50); do [ -s "$PID" ] && break; sleep 0.2; done
+  echo "started: python3 -m sacla_jax train --no-progress ${TRAIN[*]} (pid $(cat "$PID"))" >> "$LOG"
 fi
 
 WAIT_S=${WAIT_S:-480}

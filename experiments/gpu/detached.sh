@@ -13,14 +13,15 @@
 # Every call returns run.log (the training log's tail and the step reached) and, with
 # EXPORT=1 or once training has ended, run.tgz: the small files and export/ of the latest
 # checkpoint, which experiments/gpu/ingest.sh D RUN evaluates and plots here. The export is
-# made on the CPU (JAX_PLATFORMS=cpu, so it takes no GPU memory) from the latest checkpoint,
+# made beside the trainer (export_latest: GPU, else CPU) from the latest checkpoint,
 # written every CKPT steps (default 40000; each writes the runs' buffers, about 1 GB
 # for 20 Fetch runs). STOP=1 sends SIGINT: training finishes its chunk, checkpoints and
 # exits, and that checkpoint is exported. Use it on the last call that device time allows,
-# with WAIT_S lowered to that time less about 120 s.
-# ENV, STEPS, PRECISION, SETS, METHODS, CKPT, WAIT_S (default 480), EXPORT, STOP override.
-# WAIT_S=480 leaves a 600-s call room for the wheels (first call) and the CPU export (the
-# 20 Fetch runs' 1-GB checkpoint), which do not pause the training.
+# with WAIT_S lowered to that time less about 200 s.
+# ENV, STEPS, PRECISION, SETS, METHODS, CKPT, WAIT_S (default 420), EXPORT, STOP override.
+# WAIT_S=420 leaves a 600-s call room for the wheels (first call) and the export (at most
+# 2 x 90 s), which do not pause the training: a short call costs nothing but the few
+# seconds until the next one.
 # Fetch, 320k steps, 20 runs at 210-258 steps/s with TF32: about 21-25 min of training, which
 # fits a session's 30 device-minutes in three calls when the machine starts at once.
 # .xla_cache.tar (git-ignored; each call returns xla_cache.tar, save it under that name) holds
@@ -28,7 +29,7 @@
 # Session 14's, of the 20-run Fetch grid on an H200, is 10.6 MB: with the wheels (47 MB) and
 # the working tree (7.5 MB) it is just within the 64 MiB that travel.
 # Each call's processes but the trainer take 10% of the GPU memory at most (setup.sh's
-# device probe, while the trainer holds its default 75%); exports run on the CPU.
+# device probe and the exports, while the trainer holds its default 75%).
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1
 source experiments/gpu/setup.sh
 export SACLA_JAX_CACHE=/tmp/xla_cache
@@ -42,6 +43,18 @@ SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa
 alive() { [ -f "$PID" ] && [ -r "/proc/$(cat "$PID")/stat" ] && [ "$(cut -d' ' -f3 "/proc/$(cat "$PID")/stat")" != Z ]; }
 # The trainer appends to metrics.jsonl as these read it: use its complete lines only.
 complete_lines() { python3 -c "import sys; b = open(sys.argv[1], 'rb').read(); sys.stdout.buffer.write(b[:b.rfind(b'\n') + 1])" "$1"; }
+# The latest checkpoint's export into $R/export: on the GPU first, in the 10% of its memory
+# left to this call (the trainer's compile cache serves its programs; grid.sh's exports took
+# about 15 s), else on the CPU (the 320-run pendulum state does not fit in 10%).
+export_latest() {
+  rm -rf "$R/export.new"
+  for where in gpu cpu; do
+    if [ $where = gpu ]; then run=(env -u JAX_PLATFORMS); else run=(env JAX_PLATFORMS=cpu); fi
+    "${run[@]}" timeout 90 python3 -m sacla_jax export "$R" --out "$R/export.new" >> "$LOG" 2>&1 && break
+    echo "export on the $where failed or timed out (90 s)" >> "$LOG"; rm -rf "$R/export.new"
+  done
+  [ -d "$R/export.new" ] && rm -rf "$R/export" && mv "$R/export.new" "$R/export"
+}
 reached() { [ -f "$R/metrics.jsonl" ] && complete_lines "$R/metrics.jsonl" | tail -n 1 | python3 -c "import json,sys; print(json.load(sys.stdin)['step'])" || echo 0; }
 
 if ! alive && [ ! -f "$R/summary.json" ]; then
@@ -67,7 +80,7 @@ os.execvp(sys.argv[2], sys.argv[2:])' "$PID" python3 -m sacla_jax train --no-pro
   echo "started: python3 -m sacla_jax train --no-progress ${TRAIN[*]} (pid $(cat "$PID"))" >> "$LOG"
 fi
 
-WAIT_S=${WAIT_S:-480}
+WAIT_S=${WAIT_S:-420}
 while alive && [ "$SECONDS" -lt "$WAIT_S" ]; do sleep 3; done
 if alive && [ -n "${STOP:-}" ]; then
   kill -INT "$(cat "$PID")"
@@ -80,10 +93,7 @@ else
   STATE="ended at step $(reached) of $STEPS"; [ -f "$R/summary.json" ] && STATE="finished ($STATE)"
 fi
 if [ -n "${EXPORT:-}" ] || ! alive; then
-  if [ -d "$R/checkpoints" ]; then
-    rm -rf "$R/export.new" && JAX_PLATFORMS=cpu python3 -m sacla_jax export "$R" --out "$R/export.new" >> "$LOG" 2>&1 \
-      && rm -rf "$R/export" && mv "$R/export.new" "$R/export"
-  fi
+  [ -d "$R/checkpoints" ] && export_latest
   SNAP=$R.snap; rm -rf "$SNAP" && mkdir -p "$SNAP"
   for f in "${SMALL_FILES[@]}"; do  # the .json files are written whole, through a rename
     [ -f "$R/$f" ] || continue

@@ -43,19 +43,22 @@ def _wait_for_checkpoint(out: Path, proc: subprocess.Popen, timeout: float = 300
 
 @pytest.mark.slow
 def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
-    reference = _cli(tmp_path / "ref")
+    # 2000 steps, killed within 1 s of the first checkpoint: with the compile cache warm,
+    # 600 steps once finished inside the 3 s this test used to wait, and nothing was killed.
+    steps = ("--steps", "2000")
+    reference = _cli(tmp_path / "ref", *steps)
     assert reference.wait(timeout=600) == 0, reference.stdout.read()
 
-    victim = _cli(tmp_path / "killed")
+    victim = _cli(tmp_path / "killed", *steps)
     _wait_for_checkpoint(tmp_path / "killed", victim)
-    time.sleep(random.uniform(0.0, 3.0))
+    time.sleep(random.uniform(0.0, 1.0))
     victim.send_signal(signal.SIGKILL)
     victim.wait()
 
     from sacla_jax.checkpoint import latest_step
 
     step = latest_step(tmp_path / "killed" / "checkpoints")
-    assert step is not None and step < 600
+    assert step is not None and step < 2000
     resumed = subprocess.run(
         [sys.executable, "-m", "sacla_jax", "train", "--resume", str(tmp_path / "killed"), "--no-progress"],
         cwd=REPO, capture_output=True, text=True, timeout=600,

@@ -14,8 +14,8 @@
 # EXPORT=1 or once training has ended, run.tgz: the small files and export/ of the latest
 # checkpoint, which experiments/gpu/ingest.sh D RUN evaluates and plots here. The export is
 # made beside the trainer (export_latest: GPU, else CPU) from the latest checkpoint,
-# written every CKPT steps (default 40000; each writes the runs' buffers, about 1 GB
-# for 20 Fetch runs). STOP=1 sends SIGINT: training finishes its chunk, checkpoints and
+# written every CKPT steps (default 80000, about one a call for Fetch; each writes the runs'
+# buffers, about 1 GB for 20 Fetch runs). STOP=1 sends SIGINT: training finishes its chunk, checkpoints and
 # exits, and that checkpoint is exported. Use it on the last call that device time allows,
 # with WAIT_S lowered to that time less about 200 s.
 # ENV, STEPS, PRECISION, SETS, METHODS, CKPT, WAIT_S (default 420), EXPORT, STOP override.
@@ -62,7 +62,7 @@ if ! alive && [ ! -f "$R/summary.json" ]; then
     TRAIN=(--resume "$R")
   else
     TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
-           --out "$R" --set checkpoint_every="${CKPT:-40000}" --set matmul_precision="$PRECISION" $SETS)
+           --out "$R" --set checkpoint_every="${CKPT:-80000}" --set matmul_precision="$PRECISION" $SETS)
   fi
   # Its own session (os.setsid, as setsid(1) may be missing from the image), and no descriptor
   # of this call's: the call can return while it runs. A process group leader (a shell with

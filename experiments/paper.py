@@ -88,11 +88,11 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
     runs = len(config["methods"]) * config["seeds"]
     from sacla_jax.segments import describe, read_segments
 
-    segments = read_segments(run_dir)  # [] for run directories older than segments.jsonl
     if summary:
         took = describe(summary["segments"]) if summary.get("segments") else f"{summary['wall_s'] / 60:.1f} min"
         timing = f"training wall time {took}; all {summary['runs']} runs in one program"
     else:
+        segments = read_segments(run_dir)  # [] for run directories older than segments.jsonl
         took = f", after {describe(segments)} of training" if segments else ""
         timing = (f"training stopped at its time limit at step {roa['step']:,} of {config['total_steps']:,} "
                   f"(no summary.json){took}; all {runs} runs in one program")

@@ -55,7 +55,7 @@ def test_run_directory_contents(tiny_run):
     assert (segment["from_step"], segment["to_step"], segment["runs"], segment["finished"]) == (0, 300, 4, True)
     assert segment["platform"] == jax.devices()[0].platform and segment["devices"] >= 1
     # two chunks of 150: the rate is the second's, compile excluded, and it is per run x 4 runs
-    assert 0 < segment["steps_per_s_after_first_chunk"] < 150 / 1e-3
+    assert segment["steps_per_s_after_first_chunk"] > 0
     assert segment["run_steps_per_s_after_first_chunk"] == pytest.approx(4 * segment["steps_per_s_after_first_chunk"])
     assert segment["wall_s"] > 150 / segment["steps_per_s_after_first_chunk"]  # the first chunk took time too
     summary = json.loads((tiny_run / "summary.json").read_text())

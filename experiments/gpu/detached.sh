@@ -32,11 +32,7 @@
 # device probe and the exports, while the trainer holds its default 75%).
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1
 source experiments/gpu/setup.sh
-export SACLA_JAX_CACHE=/tmp/xla_cache
-mkdir -p "$SACLA_JAX_CACHE"
-[ -f .xla_cache.tar ] && [ ! -f "$SACLA_JAX_CACHE/.unpacked" ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE" \
-  && touch "$SACLA_JAX_CACHE/.unpacked"
-ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
+source experiments/gpu/grid_common.sh  # the compile cache, ENV/STEPS/PRECISION, train_args, return_cache
 R=/tmp/grid-$ENV; PID=$R.pid; LOG=$R.log
 SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa.json)
 # Running, and not a zombie: a trainer this call started stays its unreaped child after exiting.
@@ -58,12 +54,7 @@ export_latest() {
 reached() { [ -f "$R/metrics.jsonl" ] && complete_lines "$R/metrics.jsonl" | tail -n 1 | python3 -c "import json,sys; print(json.load(sys.stdin)['step'])" || echo 0; }
 
 if ! alive && [ ! -f "$R/summary.json" ]; then
-  if [ -f "$R/config.json" ]; then  # a training process of this machine ended without finishing
-    TRAIN=(--resume "$R")
-  else
-    TRAIN=(--env "$ENV" --methods "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" --seeds 5 --steps "$STEPS"
-           --out "$R" --set checkpoint_every="${CKPT:-80000}" --set matmul_precision="$PRECISION" $SETS)
-  fi
+  train_args "$R" "${METHODS:-sac,sacla:0.5,sacla:1,polyc:0.5}" 80000  # resumes an unfinished one
   # Its own session (os.setsid, as setsid(1) may be missing from the image), and no descriptor
   # of this call's: the call can return while it runs. A process group leader (a shell with
   # job control makes every job one) cannot start a session, so it forks first; the process
@@ -102,7 +93,7 @@ if [ -n "${EXPORT:-}" ] || ! alive; then
   [ -d "$R/export" ] && cp -r "$R/export" "$SNAP/"
   tar -czf "$OUT/run.tgz" -C "$SNAP" .
 fi
-tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
+return_cache
 { grep -v -e warp -e '^warning' "$LOG" | tail -n 40; echo "== $STATE"; cat "$OUT/gpu.txt"; } > "$OUT/run.log"
 rm -f "$OUT/gpu.txt"
 echo "$STATE"

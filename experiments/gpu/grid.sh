@@ -51,20 +51,12 @@
 # experiments/gpu/ingest.sh evaluates each here and joins them with `sacla-jax merge`. Every
 # part gets 0.9 / parts of the GPU memory.
 source experiments/gpu/setup.sh
-export SACLA_JAX_CACHE=/tmp/xla_cache
-mkdir -p "$SACLA_JAX_CACHE"
-[ -f .xla_cache.tar ] && tar -xf .xla_cache.tar -C "$SACLA_JAX_CACHE"
-ENV=${ENV:-pendulum}; STEPS=${STEPS:-200000}; PRECISION=${PRECISION:-highest}
+source experiments/gpu/grid_common.sh  # the compile cache, ENV/STEPS/PRECISION, train_args, return_cache
 SMALL_FILES=(config.json runs.json summary.json segments.jsonl metrics.jsonl roa.json roa_points.npz)
 
 train_part() {  # train_part RUN_DIR METHODS: train (or resume) one run directory
   local R=$1 TRAIN
-  if [ -f "$R/config.json" ]; then  # an earlier call on this (warm) machine started it
-    TRAIN=(--resume "$R")
-  else
-    TRAIN=(--env "$ENV" --methods "$2" --seeds 5 --steps "$STEPS"
-           --out "$R" --set checkpoint_every="${CKPT:-50000}" --set matmul_precision="$PRECISION" $SETS)
-  fi
+  train_args "$R" "$2" 50000
   timeout -s INT -k 60 "${TRAIN_S:-450}" python3 -m sacla_jax train --no-progress "${TRAIN[@]}"
   # EXPORT=1: the actor, NLF and WM parameters come back (a few MB, where the checkpoint
   # holds every run's buffer), so `sacla-jax evaluate` can run on another machine.
@@ -121,7 +113,7 @@ else
   tar -czf "$OUT/run.tgz" -C "$R" "${names[@]}"
   [ -f "$R/roa_points.npz" ] && [ "$(stat -c %s "$R/roa_points.npz")" -lt 16000000 ] && cp "$R/roa_points.npz" "$OUT/"
 fi
-tar -cf "$OUT/xla_cache.tar" -C "$SACLA_JAX_CACHE" . && [ "$(stat -c %s "$OUT/xla_cache.tar")" -gt 16000000 ] && rm "$OUT/xla_cache.tar"
+return_cache
 LEFT=$((${TOTAL_S:-585} - SECONDS))
 if [ "$LEFT" -gt 80 ]; then
   XLA_FLAGS="${BENCH_XLA:-}" timeout "$LEFT" python3 -m sacla_jax.bench \

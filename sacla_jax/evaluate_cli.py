@@ -188,6 +188,60 @@ def npz_kind(name: str) -> str:
     return "surface" if name.startswith(SURFACE_PREFIX) else "run"
 
 
+def _record_point_set(rows: list[dict], res: dict, estimators, sfx: str, label: str, log) -> None:
+    """One point set's per-run scalars (ROA %, reach, flatness) into `rows`, with a warning
+    for each run whose ROA % there counts rounding-level signs rather than stability."""
+    from sacla_jax import roa
+
+    for name in roa.scalar_keys(res):
+        for r, row in enumerate(rows):
+            row[f"{name}{sfx}"] = _finite_or_none(res[name][r])
+    if "reach_error" in res:
+        for r, row in enumerate(rows):
+            reach = roa.reach_summary(res["reach_error"][r])
+            row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in reach.items()})
+        _warn_unreached(rows, sfx, label, log)
+    for r, row in enumerate(rows):
+        flat = roa.flatness(res["v"][r], {e: res[f"lie_{e}"][r] for e in estimators})
+        row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in flat.items()})
+        who = f"run {row['run']} ({row['method']}, seed {row['seed']})"
+        if flat["v_spread"] < roa.FLAT_V_SPREAD:
+            log(
+                f"warning: {who}: V is flat on the {label} box (max - min = {flat['v_spread']:.1e} of its "
+                f"median), so its LV values are rounding-level and its ROA % there is not a stability estimate"
+            )
+            continue
+        tiny = {e: flat[f"tiny_lv_{e}"] for e in estimators if flat[f"tiny_lv_{e}"] >= roa.TINY_LV_WARN}
+        if tiny:
+            shares = ", ".join(f"{e} {share:.0f}%" for e, share in tiny.items())
+            log(
+                f"warning: {who}: on the {label} box most |LV| are below {roa.TINY_LV:g} x median V "
+                f"({shares} of the points), where a recompiled program can flip their signs: that ROA % "
+                f"counts rounding-level signs"
+            )
+
+
+def _surface_arrays(env, nets, params, runs, key, surface_samples: int, surface_steps) -> dict:
+    """Fig. 4's value surface for the first run of each method, as roa_points.npz arrays."""
+    import jax
+
+    from sacla_jax import roa
+
+    first: dict[str, int] = {}
+    for row in runs:
+        first.setdefault(row["method"], row["run"])
+    idx = np.array(list(first.values()))
+    steps = surface_steps or min(int(getattr(env, "max_episode_steps", 100)), 100)
+    surf = roa.make_value_surface(env, nets, num_samples=surface_samples, steps=steps)
+    sub = jax.tree_util.tree_map(lambda x: x[idx], params)
+    keys = roa.run_eval_keys(key, [runs[r]["seed"] for r in idx], len(idx))
+    out = jax.device_get(jax.jit(jax.vmap(surf))(sub, keys))
+    arrays = {f"{SURFACE_PREFIX}{name}": np.asarray(val) for name, val in out.items()}
+    arrays[f"{SURFACE_PREFIX}run"] = idx
+    arrays[f"{SURFACE_PREFIX}method"] = np.array(list(first))
+    return arrays
+
+
 def evaluate_run(
     run_dir: Path,
     points_per_axis=None,
@@ -249,46 +303,11 @@ def evaluate_run(
         if config.env == "fetch_reach":
             info["goal"] = roa.fetch_goal(env).tolist()
         point_sets[suffix or "main"] = info
-        for name in roa.scalar_keys(res):
-            for r, row in enumerate(rows):
-                row[f"{name}{sfx}"] = _finite_or_none(res[name][r])
-        if "reach_error" in res:
-            for r, row in enumerate(rows):
-                reach = roa.reach_summary(res["reach_error"][r])
-                row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in reach.items()})
-            _warn_unreached(rows, sfx, suffix or "main", log)
-        for r, row in enumerate(rows):
-            flat = roa.flatness(res["v"][r], {e: res[f"lie_{e}"][r] for e in estimators})
-            row.update({f"{k}{sfx}": _finite_or_none(val) for k, val in flat.items()})
-            if flat["v_spread"] < roa.FLAT_V_SPREAD:
-                log(
-                    f"warning: run {row['run']} ({row['method']}, seed {row['seed']}): V is flat on the "
-                    f"{suffix or 'main'} box (max - min = {flat['v_spread']:.1e} of its median), so its "
-                    f"LV values are rounding-level and its ROA % there is not a stability estimate"
-                )
-            tiny = {e: flat[f"tiny_lv_{e}"] for e in estimators if flat[f"tiny_lv_{e}"] >= roa.TINY_LV_WARN}
-            if tiny and flat["v_spread"] >= roa.FLAT_V_SPREAD:
-                shares = ", ".join(f"{e} {share:.0f}%" for e, share in tiny.items())
-                log(
-                    f"warning: run {row['run']} ({row['method']}, seed {row['seed']}): on the {suffix or 'main'} "
-                    f"box most |LV| are below {roa.TINY_LV:g} x median V ({shares} of the points), where "
-                    f"a recompiled program can flip their signs: that ROA % counts rounding-level signs"
-                )
+        _record_point_set(rows, res, estimators, sfx, suffix or "main", log)
 
     if surface:
-        first = {}
-        for row in runs:
-            first.setdefault(row["method"], row["run"])
-        idx = np.array(list(first.values()))
-        steps = surface_steps or min(int(getattr(env, "max_episode_steps", 100)), 100)
-        surf = roa.make_value_surface(env, nets, num_samples=surface_samples, steps=steps)
-        sub = jax.tree_util.tree_map(lambda x: x[idx], params)
-        keys = roa.run_eval_keys(jax.random.fold_in(key, 1000), [seeds[r] for r in idx], len(idx))
-        out = jax.device_get(jax.jit(jax.vmap(surf))(sub, keys))
-        for name, val in out.items():
-            arrays[f"{SURFACE_PREFIX}{name}"] = np.asarray(val)
-        arrays[f"{SURFACE_PREFIX}run"] = idx
-        arrays[f"{SURFACE_PREFIX}method"] = np.array(list(first))
+        surface_key = jax.random.fold_in(key, 1000)
+        arrays.update(_surface_arrays(env, nets, params, runs, surface_key, surface_samples, surface_steps))
 
     arrays["run_method"] = np.array([r["method"] for r in runs])
     arrays["run_seed"] = np.array([r["seed"] for r in runs])

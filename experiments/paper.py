@@ -78,43 +78,31 @@ def _rounding_level_note(roa: dict) -> list[str]:
     return lines
 
 
-def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
-                 train_command: str | None = None) -> str:
-    roa = json.loads((run_dir / "roa.json").read_text())
-    summary_path = run_dir / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
-    config = json.loads((run_dir / "config.json").read_text())
-    full_length = roa["step"] == grid_config(env, None).total_steps
-    runs = len(config["methods"]) * config["seeds"]
+def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str:
+    """How long training took and in how many programs, or where it stopped."""
     from sacla_jax.segments import describe, read_segments
 
-    if summary:
-        took = describe(summary["segments"]) if summary.get("segments") else f"{summary['wall_s'] / 60:.1f} min"
-        timing = f"training wall time {took}; all {summary['runs']} runs in one program"
-    else:
-        segments = read_segments(run_dir)  # [] for run directories older than segments.jsonl
-        took = f", after {describe(segments)} of training" if segments else ""
-        timing = (f"training stopped at its time limit at step {roa['step']:,} of {config['total_steps']:,} "
-                  f"(no summary.json){took}; all {runs} runs in one program")
+    runs = len(config["methods"]) * config["seeds"]
     merged_path = run_dir / "merged_from.json"
     if merged_path.is_file():  # `sacla-jax merge` joined parts trained as separate programs
         programs = len(json.loads(merged_path.read_text())["inputs"])
         how = f"in {programs} programs (split by method, same seeds; joined with sacla-jax merge)"
-        timing = (f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
-                  if summary else f"training reached step {roa['step']:,} of {config['total_steps']:,} "
-                  f"(not every part has a summary.json), {runs} runs {how}")
+        if summary:
+            return f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
+        return (f"training reached step {roa['step']:,} of {config['total_steps']:,} "
+                f"(not every part has a summary.json), {runs} runs {how}")
+    if summary:
+        took = describe(summary["segments"]) if summary.get("segments") else f"{summary['wall_s'] / 60:.1f} min"
+        return f"training wall time {took}; all {summary['runs']} runs in one program"
+    segments = read_segments(run_dir)  # [] for run directories older than segments.jsonl
+    took = f", after {describe(segments)} of training" if segments else ""
+    return (f"training stopped at its time limit at step {roa['step']:,} of {config['total_steps']:,} "
+            f"(no summary.json){took}; all {runs} runs in one program")
+
+
+def _tables(env: str, roa: dict) -> list[str]:
+    """The main table beside the paper's numbers, and the goal box's table where there is one."""
     lines = [
-        f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
-        f"{config['seeds']} seeds)",
-        "",
-        *([f"- trained and evaluated with: `{train_command}`"] if train_command else []),
-        f"- command: `{command}`",
-        f"- hardware: {hardware}; {timing}",
-        f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
-        "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
-        "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",
-        f"- paper length: {'yes' if full_length else 'NO, shortened'}",
-        "",
         "| method | WM samples | WM mean | true | sublevel (true) | paper (WM samples) |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
@@ -134,8 +122,14 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         for method in PAPER[env]:
             stats = roa["methods"].get(method, {})
             lines.append(f"| {method} | " + " | ".join(_cell(stats.get(f"{k}_goalbox")) for k in ESTIMATORS) + " |")
+    return lines
+
+
+def _unreached_notes(roa: dict) -> list[str]:
+    """Fetch: a note per point set where the arm does not settle where the grid asks."""
     from sacla_jax.roa import REACH_TOL
 
+    lines = []
     for suffix, name in (("", "main"), ("_goalbox", "goal box")):
         unreached = [row[f"unreached{suffix}"] for row in roa["runs"] if row.get(f"unreached{suffix}") is not None]
         if unreached and max(unreached) >= 1.0:
@@ -151,30 +145,67 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
                 "estimator is measured from where the arm really is; the WM estimators at the requested "
                 "observation, so the two do not look at the same states there.",
             ]
-    lines += _rounding_level_note(roa)
+    return lines
+
+
+def _ordering(env: str, roa: dict) -> list[str]:
+    """Our ordering of the methods by WM-sample ROA against the paper's, said plainly."""
     ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
     order_ours = sorted(ours, key=ours.get, reverse=True)
     order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)
-    lines += [
+    return [
         "",
         f"Ordering by WM-sample ROA, ours: {' > '.join(order_ours)}; paper: {' > '.join(order_paper)}. "
         + ("The paper's ordering reproduces." if order_ours == order_paper
            else "The paper's ordering does NOT reproduce here."),
+    ]
+
+
+def _sublevel_note(env: str, roa: dict, config: dict) -> list[str]:
+    """Why every sublevel estimate is 0 with the paper's V = |net(x)| + eps."""
+    if config.get("nlf_form", "abs") != "abs" or not all(
+        (roa["methods"].get(m, {}).get("sublevel_true") or {}).get("mean") == 0.0 for m in PAPER[env]
+    ):
+        return []
+    return [
+        "The sublevel estimate is 0 for every run: the paper's V = |net(x)| + eps takes its minimum "
+        "eps on a whole surface {net = 0}, where the Lie derivative is not negative, so no set "
+        "{V < c} above eps is certified. `--set nlf_form=quadratic` (V(g) = 0 at g only) is the "
+        "option for a meaningful sublevel estimate.",
+        "",
+    ]
+
+
+def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
+                 train_command: str | None = None) -> str:
+    """`results` (markdown) from run_dir's roa.json, config and timing, with its figures beside it."""
+    roa = json.loads((run_dir / "roa.json").read_text())
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    config = json.loads((run_dir / "config.json").read_text())
+    full_length = roa["step"] == grid_config(env, None).total_steps
+    lines = [
+        f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
+        f"{config['seeds']} seeds)",
+        "",
+        *([f"- trained and evaluated with: `{train_command}`"] if train_command else []),
+        f"- command: `{command}`",
+        f"- hardware: {hardware}; {_timing(run_dir, roa, config, summary)}",
+        f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
+        "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
+        "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",
+        f"- paper length: {'yes' if full_length else 'NO, shortened'}",
+        "",
+        *_tables(env, roa),
+        *_unreached_notes(roa),
+        *_rounding_level_note(roa),
+        *_ordering(env, roa),
         "",
         f"Figures: `{results.stem}_figures/` beside this file (phase plot, ROA curves, value "
         "surface, WM vs true LV).",
         "",
+        *_sublevel_note(env, roa, config),
     ]
-    if config.get("nlf_form", "abs") == "abs" and all(
-        (roa["methods"].get(m, {}).get("sublevel_true") or {}).get("mean") == 0.0 for m in PAPER[env]
-    ):
-        lines += [
-            "The sublevel estimate is 0 for every run: the paper's V = |net(x)| + eps takes its minimum "
-            "eps on a whole surface {net = 0}, where the Lie derivative is not negative, so no set "
-            "{V < c} above eps is certified. `--set nlf_form=quadratic` (V(g) = 0 at g only) is the "
-            "option for a meaningful sublevel estimate.",
-            "",
-        ]
     text = "\n".join(lines)
     results.parent.mkdir(parents=True, exist_ok=True)
     results.write_text(text)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 import envs  # noqa: F401  (XLA flags before jax starts)
-from sacla_jax.config import preset
+from sacla_jax.config import SAC_DTYPES, preset
 from sacla_jax.trainer import make_train, run_keys
 
 
@@ -103,7 +103,7 @@ def update_flops(trainer, state) -> float:
     return float(cost.get("flops", 0.0))
 
 
-def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0):
+def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0, sac_dtype: str = "float32"):
     """The config of one bench row: the paper's four methods when num_runs is a multiple of
     4, else SACLA(0.5) seeds. The replay buffer has the capacity of a full-length run of the
     env's preset (capacity 0), as in training: XLA's handling of the buffer arrays costs
@@ -113,12 +113,13 @@ def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: in
     full = preset(name)
     capacity = capacity or full.buffer_capacity
     steps = max(full.total_steps, capacity, chunk * (chunks + 2))
-    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity)
+    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity, sac_dtype=sac_dtype)
 
 
-def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0) -> dict:
+def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0,
+                   sac_dtype: str = "float32") -> dict:
     """One row: full training-step throughput of `num_runs` runs (see bench_config)."""
-    config = bench_config(name, num_runs, chunk, chunks, capacity)
+    config = bench_config(name, num_runs, chunk, chunks, capacity, sac_dtype)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     t0 = time.perf_counter()
@@ -149,6 +150,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "program_memory_mb": program_memory_bytes(compiled) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
+        "sac_dtype": sac_dtype,
         "compiler_options": dict(trainer.compiler_options),
     }
 
@@ -168,13 +170,18 @@ def main(argv=None) -> int:
         "--capacity", type=int, default=0,
         help="replay-buffer capacity per run (default: that of a full-length run of the env's preset)",
     )
+    parser.add_argument(
+        "--sac-dtype", default="float32", choices=SAC_DTYPES,
+        help="compute dtype of the actor and critics (config sac_dtype; bfloat16 changes the numerics)",
+    )
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     args = parser.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", args.precision)
     names = [n for n in args.envs.split(",") if n]
     device = jax.devices()[0]
     print(f"# sacla-jax bench on {device.platform}: {device.device_kind}, {len(jax.devices())} device(s), "
-          f"{platform.processor() or platform.machine()}, matmul precision {args.precision}")
+          f"{platform.processor() or platform.machine()}, matmul precision {args.precision}, "
+          f"SAC networks in {args.sac_dtype}")
     peak = matmul_peak_flops()
     print(f"measured float32 matmul peak: {peak / 1e9:,.0f} GFLOP/s per device")
     out = {"device": device.device_kind, "platform": device.platform, "matmul_peak_gflops": peak / 1e9}
@@ -192,7 +199,7 @@ def main(argv=None) -> int:
     out["train"] = []
     for name in names:
         for num_runs in (int(r) for r in args.runs.split(",")):
-            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity)
+            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype)
             out["train"].append(row)
             print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
                   f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "

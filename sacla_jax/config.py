@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 ENV_NAMES = ("pendulum", "fetch_reach")
+SAC_DTYPES = ("float32", "bfloat16")
 SWEEPABLE = ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "gamma", "tau")
 NLF_FORMS = ("abs", "quadratic")
 LIE_ESTIMATORS = ("sample", "mean")
@@ -124,6 +125,11 @@ class Config:
     # for every grid point, too slow to repeat during training on a CPU.
     eval_estimators: tuple[str, ...] = ("wm_sample", "wm_mean", "true")
     matmul_precision: str = "highest"
+    # Compute dtype of the actor and twin critics (their matmuls and activations), the
+    # largest arrays of a step: "bfloat16" halves their memory traffic on a GPU. Their
+    # parameters, Adam moments and losses, the NLF, the WM and the Lie derivatives stay
+    # float32 (LV differences of V are rounding-level even there). Changes the numerics.
+    sac_dtype: str = "float32"
     # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
     max_devices: int = 0
     # Hyperparameter grid, one program: ((field, (v1, v2, ...)), ...) over SWEEPABLE fields.
@@ -233,6 +239,8 @@ class Config:
             raise ConfigError(
                 f"matmul_precision: {self.matmul_precision!r}; allowed: default, high, highest"
             )
+        if self.sac_dtype not in SAC_DTYPES:
+            raise ConfigError(f"sac_dtype: {self.sac_dtype!r}; allowed: {', '.join(SAC_DTYPES)}")
         return self
 
     # ---------------------------------------------------------------- (de)serialisation

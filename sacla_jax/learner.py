@@ -63,9 +63,10 @@ class Networks(NamedTuple):
 
 
 def make_networks(config: Config, obs_size: int, action_size: int) -> Networks:
+    sac_dtype = None if config.sac_dtype == "float32" else jnp.dtype(config.sac_dtype)
     return Networks(
-        actor=Actor(config.actor_hidden, action_size, config.log_std_min, config.log_std_max),
-        critic=TwinCritic(config.critic_hidden),
+        actor=Actor(config.actor_hidden, action_size, config.log_std_min, config.log_std_max, sac_dtype),
+        critic=TwinCritic(config.critic_hidden, sac_dtype),
         nlf=LyapunovNet(config.nlf_hidden, config.nlf_form, config.nlf_eps),
         wm=WorldModel(config.wm_hidden, obs_size, config.wm_min_log_std, config.wm_max_log_std),
     )

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
+from typing import Any
 
 import distrax
 import flax.linen as nn
@@ -14,13 +16,14 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
     activation: str = "relu"
+    dtype: Any = None  # compute dtype (None: the inputs'); parameters stay float32
 
     @nn.compact
     def __call__(self, x):
         act = {"relu": nn.relu, "tanh": nn.tanh}[self.activation]
         for width in self.hidden:
-            x = act(nn.Dense(width)(x))
-        return nn.Dense(self.out)(x)
+            x = act(nn.Dense(width, dtype=self.dtype)(x))
+        return nn.Dense(self.out, dtype=self.dtype)(x)
 
 
 def leading_rows_dot_general(n: int):
@@ -64,14 +67,16 @@ class Actor(nn.Module):
     action_size: int
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    dtype: Any = None  # compute dtype of the layers; the heads come out float32
 
     def _heads(self, obs, dot_general=None):
+        dense = functools.partial(nn.Dense, dot_general=dot_general, dtype=self.dtype)
         h = obs
         for width in self.hidden:
-            h = nn.relu(nn.Dense(width, dot_general=dot_general)(h))
-        mean = nn.Dense(self.action_size, dot_general=dot_general)(h)
-        log_std = jnp.clip(nn.Dense(self.action_size, dot_general=dot_general)(h), self.log_std_min, self.log_std_max)
-        return mean, log_std
+            h = nn.relu(dense(width)(h))
+        mean = dense(self.action_size)(h).astype(jnp.float32)
+        log_std = dense(self.action_size)(h).astype(jnp.float32)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
     @nn.compact
     def gaussian(self, obs) -> tuple[jax.Array, jax.Array]:
@@ -105,6 +110,7 @@ class TwinCritic(nn.Module):
     """Two independent Q networks evaluated as one batched module: q of shape (2, ...)."""
 
     hidden: Sequence[int]
+    dtype: Any = None  # compute dtype of the layers; q comes out float32
 
     @nn.compact
     def __call__(self, obs, action):
@@ -116,7 +122,8 @@ class TwinCritic(nn.Module):
             out_axes=0,
             axis_size=2,
         )
-        return q_net(self.hidden, 1)(jnp.concatenate([obs, action], -1))[..., 0]
+        q = q_net(self.hidden, 1, dtype=self.dtype)(jnp.concatenate([obs, action], -1))[..., 0]
+        return q.astype(jnp.float32)
 
 
 class LyapunovNet(nn.Module):

@@ -30,6 +30,7 @@ BAD_CLI = [
     (["train", "--set", "learning_rate=1"], "learning_rate: unknown config field"),
     (["train", "--set", "eval_estimators=[\"oracle\"]"], "eval_estimators"),
     (["train", "--set", "matmul_precision=float64"], "matmul_precision: 'float64'"),
+    (["train", "--set", "sac_dtype=float16"], "sac_dtype: 'float16'; allowed: float32, bfloat16"),
     (["train", "--set", "log_std_min=3"], "log_std_min: 3 must be below log_std_max"),
     (["train", "--resume", "/nonexistent/run"], "no config.json there"),
     (["export", "/nonexistent/run"], "no config.json"),

@@ -1,5 +1,6 @@
 """Learning: SAC alone reaches a mean episode return of 950 on pendulum within 20k steps
-for at least 2 of 3 seeds (slow: about 10-15 minutes on 2 CPU cores; `make test-slow`)."""
+for at least 2 of 3 seeds, with float32 SAC networks and with bfloat16 ones (sac_dtype)
+(slow: about 10-15 minutes each on 2 CPU cores; `make test-slow`)."""
 
 import json
 
@@ -11,9 +12,11 @@ from sacla_jax.run import train
 
 
 @pytest.mark.slow
-def test_sac_solves_pendulum_within_20k_steps(tmp_path):
+@pytest.mark.parametrize("sac_dtype", ["float32", "bfloat16"])
+def test_sac_solves_pendulum_within_20k_steps(tmp_path, sac_dtype):
     config = preset(
         "pendulum",
+        sac_dtype=sac_dtype,
         methods=("sac",),
         seeds=3,
         total_steps=20_000,

@@ -128,7 +128,8 @@ class Config:
     # Compute dtype of the actor and twin critics (their matmuls and activations), the
     # largest arrays of a step: "bfloat16" halves their memory traffic on a GPU. Their
     # parameters, Adam moments and losses, the NLF, the WM and the Lie derivatives stay
-    # float32 (LV differences of V are rounding-level even there). Changes the numerics.
+    # float32 (LV differences of V are rounding-level even there). Changes the numerics;
+    # slower on a CPU (0.91x, README).
     sac_dtype: str = "float32"
     # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
     max_devices: int = 0

@@ -108,6 +108,43 @@ def _make_train_cached(config: Config) -> Trainer:
     return _make_train(config, None)
 
 
+def make_run_step(config: Config, env, nets, update):
+    """run_step(run_state, step) -> (run_state, metrics): one env step of one run, its
+    transition stored, one gradient step (kept only once learning and while healthy)."""
+    action_size = env.action_size
+
+    def run_step(rs: RunState, step) -> tuple[RunState, dict]:
+        key, k_act, k_batch, k_update = jax.random.split(rs.key, 4)
+        obs = rs.env_state.obs
+        policy_action = nets.actor.apply(rs.learner.params.actor, obs).sample(seed=k_act)
+        random_action = jax.random.uniform(k_act, (action_size,), minval=-1.0, maxval=1.0)
+        action = jnp.where(step < config.learning_starts, random_action, policy_action)
+        env_state = env.step(rs.env_state, action)
+        info = env_state.info
+        transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
+        buffer = buffer_add(rs.buffer, transition)
+
+        # Gradient steps start once `learning_starts` transitions are stored (SB3). A select,
+        # not a lax.cond: the update is needed on every step after the first hundred anyway,
+        # and on a GPU a cond costs a device-to-host sync per step.
+        batch = buffer_sample(buffer, k_batch, config.batch_size)
+        updated, metrics = update(rs.learner, batch, rs.hp, k_update)
+        learning = step + 1 >= config.learning_starts
+        metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
+        health = check_health(rs.health, step, metrics, info["next_obs"])
+        keep_new = learning & ~health.failed
+        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(keep_new, new, old), updated, rs.learner)
+        metrics = {
+            **metrics,
+            "episode_return": info["last_return"],
+            "episode_length": info["last_length"].astype(jnp.float32),
+            "episode_done": env_state.done,
+        }
+        return RunState(learner, env_state, buffer, key, rs.hp, health), metrics
+
+    return run_step
+
+
 def _make_train(config: Config, env) -> Trainer:
     env = AutoReset(env if env is not None else envs.make(config.env))
     obs_size, action_size = env.observation_size, env.action_size
@@ -146,34 +183,7 @@ def _make_train(config: Config, env) -> Trainer:
         # chunk compiles once.
         return jax.jit(init, out_shardings=shardings)(keys, hp)
 
-    def run_step(rs: RunState, step) -> tuple[RunState, dict]:
-        key, k_act, k_batch, k_update = jax.random.split(rs.key, 4)
-        obs = rs.env_state.obs
-        policy_action = nets.actor.apply(rs.learner.params.actor, obs).sample(seed=k_act)
-        random_action = jax.random.uniform(k_act, (action_size,), minval=-1.0, maxval=1.0)
-        action = jnp.where(step < config.learning_starts, random_action, policy_action)
-        env_state = env.step(rs.env_state, action)
-        info = env_state.info
-        transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
-        buffer = buffer_add(rs.buffer, transition)
-
-        # Gradient steps start once `learning_starts` transitions are stored (SB3). A select,
-        # not a lax.cond: the update is needed on every step after the first hundred anyway,
-        # and on a GPU a cond costs a device-to-host sync per step.
-        batch = buffer_sample(buffer, k_batch, config.batch_size)
-        updated, metrics = update(rs.learner, batch, rs.hp, k_update)
-        learning = step + 1 >= config.learning_starts
-        metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
-        health = check_health(rs.health, step, metrics, info["next_obs"])
-        keep_new = learning & ~health.failed
-        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(keep_new, new, old), updated, rs.learner)
-        metrics = {
-            **metrics,
-            "episode_return": info["last_return"],
-            "episode_length": info["last_length"].astype(jnp.float32),
-            "episode_done": env_state.done,
-        }
-        return RunState(learner, env_state, buffer, key, rs.hp, health), metrics
+    run_step = make_run_step(config, env, nets, update)
 
     def scan_body(state: TrainState, _):
         runs, metrics = jax.vmap(run_step, in_axes=(0, None))(state.runs, state.step)

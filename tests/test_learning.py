@@ -1,6 +1,6 @@
 """Learning: SAC alone reaches a mean episode return of 950 on pendulum within 20k steps
 for at least 2 of 3 seeds, with float32 SAC networks and with bfloat16 ones (sac_dtype)
-(slow: about 10-15 minutes each on 2 CPU cores; `make test-slow`)."""
+(slow: about 7-9 minutes each on 2 CPU cores; `make test-slow`)."""
 
 import json
 

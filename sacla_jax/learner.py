@@ -127,65 +127,76 @@ def actor_loss_and_grad(nets: Networks, critic_params, x, pi_x, pi_vjp, alpha, k
     return value, logp, grads
 
 
+def _v_fn(nets: Networks, nlf_params):
+    return lambda x, g: nets.nlf.apply(nlf_params, x, g)
+
+
+def _wm_draws(nets: Networks, config: Config, wm_params, x, u, noise_key):
+    """WM next-state draws for (x, u); the same noise_key gives the same noise."""
+    mean, log_std = nets.wm.apply(wm_params, x, u)
+    draws = lyapunov.sample_next_states(
+        mean, log_std, noise_key, num_samples=config.lie_samples, estimator=config.lie_estimator
+    )
+    return jax.lax.stop_gradient(draws)
+
+
+def _nlf_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, x, g, draws):
+    """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
+
+    def loss(nlf_params):
+        lie, v_x, v_g = lyapunov.lie_terms(_v_fn(nets, nlf_params), x, g, draws)
+        return lyapunov.lyapunov_risk(lie, v_g), (lie, v_x)
+
+    (value, (lie, v_x)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
+    params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
+    return params, opt_state, value, lie, v_x
+
+
+def _wm_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, batch: Transition):
+    """2. Gaussian NLL on the replayed transitions."""
+
+    def loss(wm_params):
+        mean, log_std = nets.wm.apply(wm_params, batch.obs, batch.action)
+        return gaussian_nll(mean, log_std, batch.next_obs)
+
+    value, grads = jax.value_and_grad(loss)(p.wm)
+    params, opt_state = _apply(p.wm, grads, opt.wm, hp.wm_lr)
+    return params, opt_state, value
+
+
+def _critic_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, batch: Transition,
+                 reward, next_pi, key):
+    """3. Twin critics on the shaped reward; only `terminated` stops bootstrapping."""
+    alpha = jnp.exp(p.log_alpha)
+    next_action, next_logp = tanh_gaussian(*next_pi).sample_and_log_prob(seed=key)
+    next_q = nets.critic.apply(p.critic_target, batch.next_obs, next_action)
+    target = sac.critic_target(next_q, next_logp, reward, batch.terminated, alpha, hp.gamma)
+
+    def loss(critic_params):
+        return sac.critic_loss(nets.critic.apply(critic_params, batch.obs, batch.action), target)
+
+    value, grads = jax.value_and_grad(loss)(p.critic)
+    params, opt_state = _apply(p.critic, grads, opt.critic, hp.critic_lr)
+    return params, opt_state, value
+
+
+def _actor_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, x, pi_x, pi_vjp,
+                critic_params, key):
+    """4. Actor against the updated critics."""
+    value, logp, grads = actor_loss_and_grad(nets, critic_params, x, pi_x, pi_vjp, jnp.exp(p.log_alpha), key)
+    params, opt_state = _apply(p.actor, grads, opt.actor, hp.actor_lr)
+    return params, opt_state, value, logp
+
+
+def _alpha_step(p: Params, opt: OptStates, hp: RunHyperparams, logp, target_entropy: float):
+    """5. Temperature, towards the target entropy -|A|."""
+    grad = jax.grad(sac.temperature_loss)(p.log_alpha, jax.lax.stop_gradient(logp), target_entropy)
+    return _apply(p.log_alpha, grad, opt.alpha, hp.alpha_lr)
+
+
 def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
     """update(learner_state, batch, hp, key) -> (learner_state, metrics dict)."""
     target_entropy = -float(action_size)
-    lie_kwargs = dict(num_samples=config.lie_samples, estimator=config.lie_estimator)
-
-    def v_fn(nlf_params):
-        return lambda x, g: nets.nlf.apply(nlf_params, x, g)
-
-    def wm_draws(wm_params, x, u, noise_key):
-        """WM next-state draws for (x, u); the same noise_key gives the same noise."""
-        mean, log_std = nets.wm.apply(wm_params, x, u)
-        return jax.lax.stop_gradient(lyapunov.sample_next_states(mean, log_std, noise_key, **lie_kwargs))
-
-    def nlf_step(p, opt, hp, x, g, draws):
-        """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
-
-        def loss(nlf_params):
-            lie, v_x, v_g = lyapunov.lie_terms(v_fn(nlf_params), x, g, draws)
-            return lyapunov.lyapunov_risk(lie, v_g), (lie, v_x)
-
-        (value, (lie, v_x)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
-        params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
-        return params, opt_state, value, lie, v_x
-
-    def wm_step(p, opt, hp, batch):
-        """2. Gaussian NLL on the replayed transitions."""
-
-        def loss(wm_params):
-            mean, log_std = nets.wm.apply(wm_params, batch.obs, batch.action)
-            return gaussian_nll(mean, log_std, batch.next_obs)
-
-        value, grads = jax.value_and_grad(loss)(p.wm)
-        params, opt_state = _apply(p.wm, grads, opt.wm, hp.wm_lr)
-        return params, opt_state, value
-
-    def critic_step(p, opt, hp, batch, reward, next_pi, key):
-        """3. Twin critics on the shaped reward; only `terminated` stops bootstrapping."""
-        alpha = jnp.exp(p.log_alpha)
-        next_action, next_logp = tanh_gaussian(*next_pi).sample_and_log_prob(seed=key)
-        next_q = nets.critic.apply(p.critic_target, batch.next_obs, next_action)
-        target = sac.critic_target(next_q, next_logp, reward, batch.terminated, alpha, hp.gamma)
-
-        def loss(critic_params):
-            return sac.critic_loss(nets.critic.apply(critic_params, batch.obs, batch.action), target)
-
-        value, grads = jax.value_and_grad(loss)(p.critic)
-        params, opt_state = _apply(p.critic, grads, opt.critic, hp.critic_lr)
-        return params, opt_state, value
-
-    def actor_step(p, opt, hp, x, pi_x, pi_vjp, critic_params, key):
-        """4. Actor against the updated critics."""
-        value, logp, grads = actor_loss_and_grad(nets, critic_params, x, pi_x, pi_vjp, jnp.exp(p.log_alpha), key)
-        params, opt_state = _apply(p.actor, grads, opt.actor, hp.actor_lr)
-        return params, opt_state, value, logp
-
-    def alpha_step(p, opt, hp, logp):
-        """5. Temperature, towards the target entropy -|A|."""
-        grad = jax.grad(sac.temperature_loss)(p.log_alpha, jax.lax.stop_gradient(logp), target_entropy)
-        return _apply(p.log_alpha, grad, opt.alpha, hp.alpha_lr)
 
     def update(state: LearnerState, batch: Transition, hp: RunHyperparams, key):
         p, opt = state
@@ -200,15 +211,19 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         # On-policy Lie derivative from off-policy states: u ~ pi(x), x~' ~ f_xi(x, u).
         u = jax.lax.stop_gradient(tanh_gaussian(*pi_x).sample(seed=k_pi))
 
-        nlf_params, nlf_opt, nlf_loss, lie_old, v_old = nlf_step(p, opt, hp, x, g, wm_draws(p.wm, x, u, k_noise))
-        wm_params, wm_opt, wm_loss = wm_step(p, opt, hp, batch)
+        nlf_params, nlf_opt, nlf_loss, lie_old, v_old = _nlf_step(
+            nets, p, opt, hp, x, g, _wm_draws(nets, config, p.wm, x, u, k_noise)
+        )
+        wm_params, wm_opt, wm_loss = _wm_step(nets, p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
-        lie, _, v_g = lyapunov.lie_terms(v_fn(nlf_params), x, g, wm_draws(wm_params, x, u, k_noise))
+        lie, _, v_g = lyapunov.lie_terms(
+            _v_fn(nets, nlf_params), x, g, _wm_draws(nets, config, wm_params, x, u, k_noise)
+        )
         reward = jax.lax.stop_gradient(lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P))
         pi_next = jax.lax.stop_gradient(pi_next)
-        critic_params, critic_opt, critic_loss = critic_step(p, opt, hp, batch, reward, pi_next, k_next)
-        actor_params, actor_opt, actor_loss, logp = actor_step(p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
-        log_alpha, alpha_opt = alpha_step(p, opt, hp, logp)
+        critic_params, critic_opt, critic_loss = _critic_step(nets, p, opt, hp, batch, reward, pi_next, k_next)
+        actor_params, actor_opt, actor_loss, logp = _actor_step(nets, p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
+        log_alpha, alpha_opt = _alpha_step(p, opt, hp, logp, target_entropy)
         # 6. Target networks (Polyak).
         critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
 

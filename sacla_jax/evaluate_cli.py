@@ -242,6 +242,60 @@ def _surface_arrays(env, nets, params, runs, key, surface_samples: int, surface_
     return arrays
 
 
+def _evaluate_point_sets(config, env, nets, params, num_params, rows, seeds, key, all_sets, figure_only,
+                         estimators, num_samples, points_per_axis, log):
+    """Evaluate every point set: per-point arrays for roa_points.npz, and (except for the
+    figure-only sets) each set's description and its per-run numbers, recorded into rows."""
+    import jax
+
+    from sacla_jax import roa
+
+    arrays: dict[str, np.ndarray] = {}
+    point_sets = {}
+    for i, (suffix, (half, pts)) in enumerate(all_sets.items()):
+        fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
+        keys = roa.run_eval_keys(jax.random.fold_in(key, i), seeds, num_params)
+        res = jax.device_get(fn(params, keys))
+        sfx = f"_{suffix}" if suffix else ""
+        arrays[f"{POINTS_PREFIX}{sfx}"] = np.asarray(pts)
+        for name, val in res.items():
+            if name.startswith(roa.SCALAR_PREFIXES):
+                continue
+            arrays[f"{name}{sfx}"] = np.asarray(val)
+        if suffix in figure_only:
+            continue
+        n_axis = points_per_axis or roa.DEFAULT_GRIDS[config.env][1]
+        info = {"box": half, "points_per_axis": n_axis, "n": int(pts.shape[0])}
+        if config.env == "fetch_reach":
+            info["goal"] = roa.fetch_goal(env).tolist()
+        point_sets[suffix or "main"] = info
+        _record_point_set(rows, res, estimators, sfx, suffix or "main", log)
+    return arrays, point_sets
+
+
+def _roa_json(run_dir, env_name, step, estimators, num_samples, seed, point_sets, rows) -> dict:
+    """roa.json: the evaluation's settings, every run's numbers and the per-method summary."""
+    return {
+        "run_dir": str(run_dir),
+        "env": env_name,
+        "step": int(step),
+        "estimators": list(estimators),
+        "num_samples": int(num_samples),
+        "seed": int(seed),
+        # how the WM draws were keyed; `merge` refuses parts evaluated another way (the
+        # draws of older roa.json files depended on a run's index in its program)
+        "wm_draws": WM_DRAWS,
+        "point_sets": point_sets,
+        "units": "roa_*, sublevel_* and undecided_* (LV exactly 0 or not finite) in % of the test "
+        "points; level_* is the sublevel value c (null: every point decreases); v_spread = "
+        "(max V - min V) / median V (below 1e-3: V is flat and the ROA % there means little); "
+        "tiny_lv_* = % of the finite-LV points with |LV| < 2e-4 x median V, rounding-level signs",
+        "std": STD_NOTE,
+        "runs": rows,
+        "methods": summarize(rows, summary_keys(rows)),
+    }
+
+
 def evaluate_run(
     run_dir: Path,
     points_per_axis=None,
@@ -284,26 +338,10 @@ def evaluate_run(
         f"{', '.join(estimators)}, K={num_samples} (compiling first)..."
     )
     rows = [dict(r) for r in runs]
-    arrays: dict[str, np.ndarray] = {}
-    point_sets = {}
-    for i, (suffix, (half, pts)) in enumerate({**sets, **figure_sets}.items()):
-        fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
-        keys = roa.run_eval_keys(jax.random.fold_in(key, i), seeds, num_params)
-        res = jax.device_get(fn(params, keys))
-        sfx = f"_{suffix}" if suffix else ""
-        arrays[f"{POINTS_PREFIX}{sfx}"] = np.asarray(pts)
-        for name, val in res.items():
-            if name.startswith(roa.SCALAR_PREFIXES):
-                continue
-            arrays[f"{name}{sfx}"] = np.asarray(val)
-        if suffix in figure_sets:
-            continue
-        n_axis = points_per_axis or roa.DEFAULT_GRIDS[config.env][1]
-        info = {"box": half, "points_per_axis": n_axis, "n": int(pts.shape[0])}
-        if config.env == "fetch_reach":
-            info["goal"] = roa.fetch_goal(env).tolist()
-        point_sets[suffix or "main"] = info
-        _record_point_set(rows, res, estimators, sfx, suffix or "main", log)
+    arrays, point_sets = _evaluate_point_sets(
+        config, env, nets, params, num_params, rows, seeds, key, {**sets, **figure_sets}, set(figure_sets),
+        estimators, num_samples, points_per_axis, log,
+    )
 
     if surface:
         surface_key = jax.random.fold_in(key, 1000)
@@ -311,25 +349,7 @@ def evaluate_run(
 
     arrays["run_method"] = np.array([r["method"] for r in runs])
     arrays["run_seed"] = np.array([r["seed"] for r in runs])
-    result = {
-        "run_dir": str(run_dir),
-        "env": config.env,
-        "step": int(step),
-        "estimators": list(estimators),
-        "num_samples": int(num_samples),
-        "seed": int(seed),
-        # how the WM draws were keyed; `merge` refuses parts evaluated another way (the
-        # draws of older roa.json files depended on a run's index in its program)
-        "wm_draws": WM_DRAWS,
-        "point_sets": point_sets,
-        "units": "roa_*, sublevel_* and undecided_* (LV exactly 0 or not finite) in % of the test "
-        "points; level_* is the sublevel value c (null: every point decreases); v_spread = "
-        "(max V - min V) / median V (below 1e-3: V is flat and the ROA % there means little); "
-        "tiny_lv_* = % of the finite-LV points with |LV| < 2e-4 x median V, rounding-level signs",
-        "std": STD_NOTE,
-        "runs": rows,
-        "methods": summarize(rows, summary_keys(rows)),
-    }
+    result = _roa_json(run_dir, config.env, step, estimators, num_samples, seed, point_sets, rows)
     write_npz_atomic(run_dir / "roa_points.npz", arrays)
     write_json_atomic(run_dir / "roa.json", result)
     return result

@@ -107,11 +107,11 @@ def kernel_table(kernels: list[tuple[str, float]], steps: int, top: int, hlo: di
     }
 
 
-def trace_steps(num_runs: int, env: str, steps: int, log_dir: str) -> tuple[float, str]:
+def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: str = "float32") -> tuple[float, str]:
     """Compile a chunk of `steps` scanned training steps, run it twice untimed (past
     learning_starts), then once under the profiler; returns the traced wall time and the
     compiled program's HLO text."""
-    config = bench_config(env, num_runs, steps, 3)
+    config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     compiled = trainer.run_chunk.lower(state, steps).compile()
@@ -132,13 +132,15 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--steps", type=int, default=50, help="scanned steps in the traced chunk")
     parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
+    parser.add_argument("--sac-dtype", default="float32", choices=("float32", "bfloat16"),
+                        help="compute dtype of the actor and critics (config sac_dtype)")
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--hlo", default=None, help="also write the compiled program's HLO text to this file")
     args = parser.parse_args(argv)
     jax.config.update("jax_default_matmul_precision", args.precision)
     log_dir = tempfile.mkdtemp(prefix="sacla-profile-")
-    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir)
+    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype)
     if args.hlo:
         with open(args.hlo, "w") as f:
             f.write(hlo_text)
@@ -149,9 +151,10 @@ def main(argv=None) -> int:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
     table = kernel_table(device_kernels(events), args.steps, args.top, hlo_instructions(hlo_text))
-    table.update(env=args.env, runs=args.runs, precision=args.precision,
+    table.update(env=args.env, runs=args.runs, precision=args.precision, sac_dtype=args.sac_dtype,
                  device=jax.devices()[0].device_kind, wall_us_per_step=wall / args.steps * 1e6)
-    print(f"# profile: {args.env}, {args.runs} runs, precision {args.precision}, {table['device']}")
+    print(f"# profile: {args.env}, {args.runs} runs, precision {args.precision}, SAC in {args.sac_dtype}, "
+          f"{table['device']}")
     print(f"wall {table['wall_us_per_step']:,.0f} us/step, kernels {table['kernel_us_per_step']:,.0f} us/step "
           f"in {table['kernels_per_step']:,.0f} kernels/step")
     if not table["top"]:

@@ -204,6 +204,45 @@ class _TensorBoard:
             writer.close()
 
 
+def _initial_state(config: Config, trainer, out: Path, resume: bool, log):
+    """(state, step): a fresh state, or the latest checkpoint's when resuming."""
+    state = trainer.init(run_keys(config))
+    step = 0
+    if resume and latest_step(out / "checkpoints") is not None:
+        restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs)
+        # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
+        state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
+        _truncate_metrics(out / "metrics.jsonl", step)
+        log(f"resumed {out} at step {step}")
+    elif resume:
+        # Stopped before its first checkpoint: start over, and drop the rows of that attempt
+        # so metrics.jsonl does not hold two of each step.
+        _truncate_metrics(out / "metrics.jsonl", 0)
+        log(f"{out} has no checkpoint yet: training it from step 0")
+    return state, step
+
+
+def _summary(runs: list, rows: list, step: int, segments: list, log) -> dict:
+    """summary.json's content; logs each run whose training failed (a non-finite quantity)."""
+    failed = [
+        {"run": info["run"], "method": info["method"], "seed": info["seed"], "step": row["failed_step"],
+         "quantity": row["failed_quantity"]}
+        for info, row in zip(runs, rows, strict=False) if row.get("failed")
+    ]
+    for f in failed:
+        log(f"run {f['run']} ({f['method']}, seed {f['seed']}) FAILED: {f['quantity']} became "
+            f"non-finite at step {f['step']}; its updates stopped there")
+    return {
+        "failed_runs": failed,
+        "steps": step,
+        "runs": len(runs),
+        # every training process of this run directory, resumes and redone work included
+        "wall_s": float(sum(s["wall_s"] for s in segments)),
+        "segments": segments,
+        "final": [{**info, **row} for info, row in zip(runs, rows, strict=False)],
+    }
+
+
 def train(
     config: Config | None,
     out: Path,
@@ -227,19 +266,7 @@ def train(
 
     trainer = make_train(config)
     log(check_memory(config, trainer))
-    state = trainer.init(run_keys(config))
-    step = 0
-    if resume and latest_step(out / "checkpoints") is not None:
-        restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs)
-        # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
-        state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
-        _truncate_metrics(out / "metrics.jsonl", step)
-        log(f"resumed {out} at step {step}")
-    elif resume:
-        # Stopped before its first checkpoint: start over, and drop the rows of that attempt
-        # so metrics.jsonl does not hold two of each step.
-        _truncate_metrics(out / "metrics.jsonl", 0)
-        log(f"{out} has no checkpoint yet: training it from step 0")
+    state, step = _initial_state(config, trainer, out, resume, log)
     runs = config.runs()
     log(
         f"training {len(runs)} run(s) on {config.env} for {config.total_steps} steps "
@@ -255,23 +282,7 @@ def train(
     segment = segment_record(start_step, step, wall, steady, len(runs), step >= config.total_steps,
                              trainer.mesh.devices.flatten())
     segments = append_segment(out, segment)
-    failed = [
-        {"run": info["run"], "method": info["method"], "seed": info["seed"], "step": row["failed_step"],
-         "quantity": row["failed_quantity"]}
-        for info, row in zip(runs, rows, strict=False) if row.get("failed")
-    ]
-    for f in failed:
-        log(f"run {f['run']} ({f['method']}, seed {f['seed']}) FAILED: {f['quantity']} became "
-            f"non-finite at step {f['step']}; its updates stopped there")
-    summary = {
-        "failed_runs": failed,
-        "steps": step,
-        "runs": len(runs),
-        # every training process of this run directory, resumes and redone work included
-        "wall_s": float(sum(s["wall_s"] for s in segments)),
-        "segments": segments,
-        "final": [{**info, **row} for info, row in zip(runs, rows, strict=False)],
-    }
+    summary = _summary(runs, rows, step, segments, log)
     if step < config.total_steps:
         log(f"interrupted at step {step} ({_segment_line(segment)}): checkpoint saved; "
             f"continue with --resume {out}")

@@ -145,12 +145,9 @@ def make_run_step(config: Config, env, nets, update):
     return run_step
 
 
-def _make_train(config: Config, env) -> Trainer:
-    env = AutoReset(env if env is not None else envs.make(config.env))
+def _make_init(config: Config, env, nets, mesh, num_padded: int):
+    """(init(keys, hp=None) -> TrainState placed on the mesh, state_shardings(shape))."""
     obs_size, action_size = env.observation_size, env.action_size
-    nets = make_networks(config, obs_size, action_size)
-    equilibrium = jax.vmap(env.unwrapped.equilibrium)
-    update = make_update(nets, config, equilibrium, action_size)
     capacity = config.buffer_capacity
 
     def init_run(key, hp: RunHyperparams) -> RunState:
@@ -160,13 +157,9 @@ def _make_train(config: Config, env) -> Trainer:
             learner, env.reset(k_env), buffer_init(capacity, obs_size, action_size), k_run, hp, healthy()
         )
 
-    def init(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
-        hp = run_hyperparams(config) if hp is None else hp
+    def init(keys: jax.Array, hp: RunHyperparams) -> TrainState:
         runs = jax.vmap(init_run)(keys, hp)
         return TrainState(runs, jnp.zeros((), jnp.int32))
-
-    mesh = runs_mesh(config.num_runs, config.max_devices)
-    num_padded = padded_runs(config.num_runs, mesh)
 
     def state_shardings(state_shape):
         return TrainState(
@@ -183,7 +176,12 @@ def _make_train(config: Config, env) -> Trainer:
         # chunk compiles once.
         return jax.jit(init, out_shardings=shardings)(keys, hp)
 
-    run_step = make_run_step(config, env, nets, update)
+    return init_sharded, state_shardings
+
+
+def _jit_chunk(run_step, chunk_shardings, compiler_options: tuple):
+    """run_chunk(state, num_steps) -> (state, metrics [T, R]): the scanned, vmapped steps,
+    jitted with the state donated and laid out over the mesh."""
 
     def scan_body(state: TrainState, _):
         runs, metrics = jax.vmap(run_step, in_axes=(0, None))(state.runs, state.step)
@@ -192,10 +190,7 @@ def _make_train(config: Config, env) -> Trainer:
     def run_chunk(state: TrainState, num_steps: int):
         return jax.lax.scan(scan_body, state, None, length=num_steps)
 
-    compiler_options = tuple(scan_compiler_options(num_padded // mesh.size, jax.default_backend()).items())
-    state_shape = jax.eval_shape(init_sharded, run_keys(config))
-    chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
-    jit_chunk = jax.jit(
+    return jax.jit(
         run_chunk,
         static_argnums=1,
         donate_argnums=0,
@@ -204,6 +199,18 @@ def _make_train(config: Config, env) -> Trainer:
         compiler_options=dict(compiler_options),
     )
 
+
+def _make_train(config: Config, env) -> Trainer:
+    env = AutoReset(env if env is not None else envs.make(config.env))
+    nets = make_networks(config, env.observation_size, env.action_size)
+    update = make_update(nets, config, jax.vmap(env.unwrapped.equilibrium), env.action_size)
+    mesh = runs_mesh(config.num_runs, config.max_devices)
+    num_padded = padded_runs(config.num_runs, mesh)
+    init_sharded, state_shardings = _make_init(config, env, nets, mesh, num_padded)
+    compiler_options = tuple(scan_compiler_options(num_padded // mesh.size, jax.default_backend()).items())
+    state_shape = jax.eval_shape(init_sharded, run_keys(config))
+    chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
+    run_step = make_run_step(config, env, nets, update)
     return Trainer(
         config=config,
         env=env,
@@ -211,7 +218,7 @@ def _make_train(config: Config, env) -> Trainer:
         mesh=mesh,
         num_padded=num_padded,
         init=init_sharded,
-        run_chunk=jit_chunk,
+        run_chunk=_jit_chunk(run_step, chunk_shardings, compiler_options),
         update=update,
         compiler_options=compiler_options,
     )

@@ -183,6 +183,12 @@ class Config:
         if self.env not in ENV_NAMES:
             raise ConfigError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENV_NAMES)}")
         parse_methods(self.methods)
+        self._check_counts()
+        self._check_numbers()
+        self._check_choices()
+        return self
+
+    def _check_counts(self) -> None:
         _int_at_least("seeds", self.seeds, 1)
         _int_at_least("seed_offset", self.seed_offset, 0)
         _int_at_least("total_steps", self.total_steps, 1)
@@ -203,8 +209,8 @@ class Config:
                 f"batch_size: {self.batch_size} exceeds the buffer capacity "
                 f"{self.buffer_capacity} (min of buffer_size and total_steps)"
             )
-        if self.learning_starts < 1 or self.batch_size > self.total_steps:
-            raise ConfigError(f"batch_size: {self.batch_size} exceeds total_steps")
+
+    def _check_numbers(self) -> None:
         for name in ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "init_alpha"):
             _positive_float(name, getattr(self, name))
         _in_range("gamma", self.gamma, 0.0, 1.0, include_high=False)
@@ -216,12 +222,6 @@ class Config:
                 isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths
             ):
                 raise ConfigError(f"{name}: need a non-empty tuple of positive ints, got {widths!r}")
-        if self.nlf_form not in NLF_FORMS:
-            raise ConfigError(f"nlf_form: {self.nlf_form!r}; allowed: {', '.join(NLF_FORMS)}")
-        if self.lie_estimator not in LIE_ESTIMATORS:
-            raise ConfigError(
-                f"lie_estimator: {self.lie_estimator!r}; allowed: {', '.join(LIE_ESTIMATORS)}"
-            )
         if not self.log_std_min < self.log_std_max:
             raise ConfigError(
                 f"log_std_min: {self.log_std_min} must be below log_std_max {self.log_std_max}"
@@ -230,6 +230,14 @@ class Config:
             raise ConfigError(
                 f"wm_min_log_std: {self.wm_min_log_std} must be below wm_max_log_std "
                 f"{self.wm_max_log_std}"
+            )
+
+    def _check_choices(self) -> None:
+        if self.nlf_form not in NLF_FORMS:
+            raise ConfigError(f"nlf_form: {self.nlf_form!r}; allowed: {', '.join(NLF_FORMS)}")
+        if self.lie_estimator not in LIE_ESTIMATORS:
+            raise ConfigError(
+                f"lie_estimator: {self.lie_estimator!r}; allowed: {', '.join(LIE_ESTIMATORS)}"
             )
         unknown = [e for e in self.eval_estimators if e not in ("wm_sample", "wm_mean", "true")]
         if unknown or not isinstance(self.eval_estimators, tuple):
@@ -243,7 +251,6 @@ class Config:
             )
         if self.sac_dtype not in SAC_DTYPES:
             raise ConfigError(f"sac_dtype: {self.sac_dtype!r}; allowed: {', '.join(SAC_DTYPES)}")
-        return self
 
     # ---------------------------------------------------------------- (de)serialisation
     def to_dict(self) -> dict[str, Any]:

@@ -131,55 +131,44 @@ FROZEN_JOINTS = ("robot0:slide0", "robot0:slide1", "robot0:slide2",
                  "robot0:head_pan_joint", "robot0:head_tilt_joint")
 
 
-def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
-              iterations: int = 3, ls_iterations: int = 4,
-              freeze=FROZEN_JOINTS) -> mujoco.MjModel:
-    """The original model, changed (here, in Python) so that MJX loads it and runs it fast.
+def _freeze_static_joints(spec, qpos, freeze):
+    """Remove the joints in `freeze`, with the base placed where the setup puts it; returns
+    the original model (for its inverse inertias)."""
+    # Joints that never move, removed: the base slides have damping 1e11 (they move
+    # < 4e-8 m in an episode); the head pan/tilt joints only carry the head, which
+    # touches nothing once mesh contacts are off, and which couples to the arm only
+    # through the torso slide (damping 1e7). Removing them also removes the 1e11
+    # damping that costs float32 MJX ~3 mm of grip_pos accuracy. The torso lift is
+    # kept: it rises ~6 mm per episode (it starts below its joint limit).
+    # The base is placed at its setup position; static bodies (the base, the head,
+    # the camera frames) are then fused into their parents: same masses and
+    # kinematics, a shallower tree for MJX.
+    base = spec.body("robot0:base_link")
+    orig = original_model()
+    adr = [orig.jnt_qposadr[orig.joint(f"robot0:slide{i}").id] for i in range(3)]
+    q = orig.qpos0 if qpos is None else qpos
+    base.pos = np.asarray(base.pos) + np.asarray(q)[adr]
+    for name in freeze:
+        spec.delete(spec.joint(name))
+    spec.compiler.fusestatic = True
+    return orig
 
-    `qpos`: the original model's qpos after setup (`env_setup`), used to place the bodies
-    of the frozen joints where the original has them.
-    """
-    spec = load_spec()
-    if freeze:
-        # Joints that never move, removed: the base slides have damping 1e11 (they move
-        # < 4e-8 m in an episode); the head pan/tilt joints only carry the head, which
-        # touches nothing once mesh contacts are off, and which couples to the arm only
-        # through the torso slide (damping 1e7). Removing them also removes the 1e11
-        # damping that costs float32 MJX ~3 mm of grip_pos accuracy. The torso lift is
-        # kept: it rises ~6 mm per episode (it starts below its joint limit).
-        # The base is placed at its setup position; static bodies (the base, the head,
-        # the camera frames) are then fused into their parents: same masses and
-        # kinematics, a shallower tree for MJX.
-        base = spec.body("robot0:base_link")
-        orig = original_model()
-        adr = [orig.jnt_qposadr[orig.joint(f"robot0:slide{i}").id] for i in range(3)]
-        q = orig.qpos0 if qpos is None else qpos
-        base.pos = np.asarray(base.pos) + np.asarray(q)[adr]
-        for name in freeze:
-            spec.delete(spec.joint(name))
-        spec.compiler.fusestatic = True
-    table = spec.body("table0")
-    table.geoms[0].name = "table0:box"  # unnamed in the XML; named to find it after fusing
-    if contacts == "table_plane":
-        # The table top as a plane (normal +z at z = 0.4) for the finger boxes to collide
-        # with: plane-box is MJX's cheapest contact for a box; the reachable workspace
-        # (goal +-0.15 around x 1.34, y 0.75) lies well inside the table's 0.5 x 0.7 top,
-        # so the box's edges and sides are never reached. Matches the box to < 1e-6 in C.
-        top = table.add_geom()
-        top.name = "table0:top"
-        top.type = mujoco.mjtGeom.mjGEOM_PLANE
-        top.size = [0.25, 0.35, 0.01]
-        top.pos = [0.0, 0.0, 0.2]
-        top.rgba = [0, 0, 0, 0]
-        top.condim = 3  # as the table box (the MJCF default)
-    m = spec.compile()
-    _reset_mocap_welds(m)
-    if freeze:
-        # The constraint softness uses the inverse inertias at qpos0 (body_invweight0,
-        # dof_invweight0), which the compiler derives from the mass matrix; without the
-        # base slides the whole robot can no longer yield, and the weld would get ~10%
-        # stiffer (5e-3 m of grip_pos over a bang-bang episode). Keep the original's.
-        _copy_invweight(orig, m)
+
+def _add_table_plane(table) -> None:
+    # The table top as a plane (normal +z at z = 0.4) for the finger boxes to collide
+    # with: plane-box is MJX's cheapest contact for a box; the reachable workspace
+    # (goal +-0.15 around x 1.34, y 0.75) lies well inside the table's 0.5 x 0.7 top,
+    # so the box's edges and sides are never reached. Matches the box to < 1e-6 in C.
+    top = table.add_geom()
+    top.name = "table0:top"
+    top.type = mujoco.mjtGeom.mjGEOM_PLANE
+    top.size = [0.25, 0.35, 0.01]
+    top.pos = [0.0, 0.0, 0.2]
+    top.rgba = [0, 0, 0, 0]
+    top.condim = 3  # as the table box (the MJCF default)
+
+
+def _set_contacts(m: mujoco.MjModel, contacts: str) -> None:
     # Contacts. The original collides every mesh. MJX cannot load plane-mesh pairs with a
     # margin, and mesh-mesh (convex) collisions are very slow in MJX. In reach, only the
     # fingers touch anything that matters: the table top, for goals below z ~0.42. (The
@@ -198,6 +187,31 @@ def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
     if contacts != "none":
         m.geom_contype[keep] = 1
         m.geom_conaffinity[keep] = 1
+
+
+def mjx_model(qpos: np.ndarray | None = None, contacts: str = "table_plane",
+              iterations: int = 3, ls_iterations: int = 4,
+              freeze=FROZEN_JOINTS) -> mujoco.MjModel:
+    """The original model, changed (here, in Python) so that MJX loads it and runs it fast.
+
+    `qpos`: the original model's qpos after setup (`env_setup`), used to place the bodies
+    of the frozen joints where the original has them.
+    """
+    spec = load_spec()
+    orig = _freeze_static_joints(spec, qpos, freeze) if freeze else None
+    table = spec.body("table0")
+    table.geoms[0].name = "table0:box"  # unnamed in the XML; named to find it after fusing
+    if contacts == "table_plane":
+        _add_table_plane(table)
+    m = spec.compile()
+    _reset_mocap_welds(m)
+    if freeze:
+        # The constraint softness uses the inverse inertias at qpos0 (body_invweight0,
+        # dof_invweight0), which the compiler derives from the mass matrix; without the
+        # base slides the whole robot can no longer yield, and the weld would get ~10%
+        # stiffer (5e-3 m of grip_pos over a bang-bang episode). Keep the original's.
+        _copy_invweight(orig, m)
+    _set_contacts(m, contacts)
     # Solver: the original uses Newton with 100 iterations, 50 line-search iterations and
     # tolerance 1e-8 (MuJoCo defaults). Newton converges in two or three iterations here
     # (a soft weld, a joint limit, a few contacts): in C MuJoCo 3 iterations match 100

@@ -134,6 +134,21 @@ def reach_summary(reach_error, tol: float = REACH_TOL) -> dict:
     }
 
 
+def _true_lie(out: dict, x, u, v_fn, goal_fn, true_step, true_transition):
+    """The simulator's one-step LV, from the state it actually starts in (Fetch cannot
+    always be set to the point); its start, next state and reach error go into `out`."""
+    if true_transition is None:
+        if true_step is None:
+            raise ValueError("roa_core: the true estimator needs true_step or true_transition")
+        x0, x1 = x, true_step(x, u)
+    else:
+        x0, x1 = true_transition(x)
+    g0 = goal_fn(x0)
+    v0 = v_fn(x0, g0)
+    out.update(true_start=x0, true_next=x1, reach_error=jnp.linalg.norm(x0 - x, axis=-1), v_true_start=v0)
+    return v_fn(x1, g0) - v0
+
+
 def roa_core(
     points,
     key,
@@ -177,17 +192,7 @@ def roa_core(
     if "wm_mean" in estimators:
         lies["wm_mean"] = v_fn(mean, g) - v
     if "true" in estimators:
-        if true_transition is None:
-            if true_step is None:
-                raise ValueError("roa_core: the true estimator needs true_step or true_transition")
-            x0, x1 = x, true_step(x, u)
-        else:
-            x0, x1 = true_transition(x)
-        g0 = goal_fn(x0)
-        v0 = v_fn(x0, g0)
-        lies["true"] = v_fn(x1, g0) - v0
-        out.update(true_start=x0, true_next=x1, reach_error=jnp.linalg.norm(x0 - x, axis=-1))
-        out["v_true_start"] = v0
+        lies["true"] = _true_lie(out, x, u, v_fn, goal_fn, true_step, true_transition)
     for name in estimators:
         lie = lies[name]
         out[f"lie_{name}"] = lie

@@ -129,7 +129,8 @@ class Config:
     # largest arrays of a step: "bfloat16" halves their memory traffic, 1.26x at 320
     # pendulum runs on an H100 (1.05x at 20; README). Their parameters, Adam moments and
     # losses, the NLF, the WM and the Lie derivatives stay float32 (LV differences of V
-    # are rounding-level even there). Changes the numerics; slower on a CPU (0.91x).
+    # are rounding-level even there). Changes the numerics: pendulum ROA % about 10 points
+    # lower at 20k (9 seeds, README); slower on a CPU (0.91x).
     sac_dtype: str = "float32"
     # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
     max_devices: int = 0

@@ -7,7 +7,9 @@ gradient step (NLF, WM, critics, actor, temperature, targets). Throughput is run
 peak; the bench prints the achieved fraction of it. "step MB" is the device memory the
 compiled chunk needs per device (XLA memory analysis); "peak MB" is the process's peak so
 far (device peak on accelerators, so it includes the matmul probe and earlier rows; the
-resident set on the CPU, compilation included).
+resident set on the CPU, compilation included). "spread" is (slowest - fastest) / median of
+the timed chunks; above 50% the bench says to repeat the row. A row slowed throughout (another
+process on a shared GPU) keeps a small spread: compare repeats, not one row.
 
   python -m sacla_jax.bench                        # both envs, 1 and 20 runs
   python -m sacla_jax.bench --envs pendulum --runs 1,20,80,320 --json out.json
@@ -116,6 +118,16 @@ def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: in
     return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity, sac_dtype=sac_dtype)
 
 
+def chunk_spread(times) -> float:
+    """(slowest - fastest) / median of the timed chunks: how far the chunks disagree. A row
+    whose chunks spread widely was disturbed partway (a shared machine), so its median is
+    suspect; a uniformly slow row keeps a small spread, and only a repeat exposes it."""
+    return (max(times) - min(times)) / statistics.median(times)
+
+
+SPREAD_WARN = 0.5  # above this the bench says to repeat the row (quiet 2-core CPU: 100-step chunks spread 9-28%)
+
+
 def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0,
                    sac_dtype: str = "float32") -> dict:
     """One row: full training-step throughput of `num_runs` runs (see bench_config)."""
@@ -127,7 +139,10 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
     compile_s = time.perf_counter() - t0
     flops_per_run_step = update_flops(trainer, state)
     # One untimed chunk first: past learning_starts, every timed step has its gradient step.
+    # Waited for: dispatch is asynchronous, and the first timed chunk would otherwise carry
+    # the rest of this one (the median of 3 or more chunks hid it; the spread shows it).
     state, _ = compiled(state)
+    jax.block_until_ready(state)
     times = []
     for _ in range(chunks):
         t0 = time.perf_counter()
@@ -142,6 +157,7 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "runs": num_runs,
         "devices": devices,
         "run_steps_per_s": rate,
+        "chunk_spread": chunk_spread(times),
         "per_run_steps_per_s": rate / num_runs,
         "compile_s": compile_s,
         "gflop_per_run_step": flops_per_run_step / 1e9,
@@ -195,7 +211,7 @@ def main(argv=None) -> int:
                 print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
 
     print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
-          "| step MB | peak MB | buffer |\n| --- " + "| ---: " * 11 + "|")
+          "| step MB | peak MB | buffer | spread |\n| --- " + "| ---: " * 12 + "|")
     out["train"] = []
     for name in names:
         for num_runs in (int(r) for r in args.runs.split(",")):
@@ -205,9 +221,12 @@ def main(argv=None) -> int:
                   f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
                   f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
                   f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "
-                  f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} |",
+                  f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} | {row['chunk_spread']:.1%} |",
                   flush=True)
     for row in out["train"]:
+        if row["chunk_spread"] > SPREAD_WARN:
+            print(f"- {row['env']}, {row['runs']} runs: the timed chunks spread {row['chunk_spread']:.0%} "
+                  "(slowest - fastest, of the median): something disturbed it partway; repeat the row")
         if row["compiler_options"]:
             print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/xla_flags.py)")
     if args.json:

@@ -35,3 +35,15 @@ def test_program_memory_counts_arguments_outputs_and_donation():
     # input and output both live: 2 MiB; donated, the output reuses the input: 1 MiB
     assert program_memory_bytes(kept) >= 2 * 2**20
     assert 2**20 <= program_memory_bytes(donated) < 2 * 2**20
+
+
+def test_chunk_spread_flags_a_row_disturbed_partway():
+    from sacla_jax.bench import SPREAD_WARN, chunk_spread
+
+    steady = [1.00, 1.02, 0.99, 1.01, 1.00]
+    assert chunk_spread(steady) == pytest.approx(0.03)
+    assert chunk_spread(steady) < SPREAD_WARN
+    # one chunk of five ran at a third of the speed: the median barely moves, the spread shows it
+    disturbed = [1.00, 1.02, 3.00, 1.01, 1.00]
+    assert chunk_spread(disturbed) == pytest.approx(2.0 / 1.01)
+    assert chunk_spread(disturbed) > SPREAD_WARN

@@ -29,6 +29,7 @@ The loops carry only (qpos, qvel, warm start), and so does `State.pipeline_state
 
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -386,18 +387,22 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
     h = m.opt.timestep
     damp = np.diag(h * m.dof_damping)
 
-    def substep(mx, d_base, q, v, w):
-        d = d_base.replace(qpos=q, qvel=v)
-        d = smooth.kinematics(mx, d)
-        d = smooth.com_pos(mx, d)
-        d = smooth.crb(mx, d)
-        d = collision_driver.collision(mx, d) if table is None else table(d)
-        d = constraint.make_constraint(mx, d)
-        d = smooth.com_vel(mx, d)
-        d = passive.passive(mx, d)
-        d = smooth.rne(mx, d)
-        if fix is not None:
-            d = fix(mx, d)
+    # Each stage under its own name, so that a GPU profile (experiments/gpu/profile.py,
+    # "by stage") can sum its kernels; names change the program's metadata only.
+    kinematics = jax.named_call(smooth.kinematics, name="kinematics")
+    com_pos = jax.named_call(smooth.com_pos, name="com_pos")
+    crb = jax.named_call(smooth.crb, name="crb")
+    contacts = jax.named_call(
+        (lambda mx, d: collision_driver.collision(mx, d)) if table is None else (lambda mx, d: table(d)),
+        name="contacts")
+    constraints = jax.named_call(constraint.make_constraint, name="constraints")
+    com_vel = jax.named_call(smooth.com_vel, name="com_vel")
+    passive_forces = jax.named_call(passive.passive, name="passive")
+    rne = jax.named_call(smooth.rne, name="rne")
+    weld_jdot = jax.named_call(fix, name="weld_jdot") if fix is not None else (lambda mx, d: d)
+
+    @functools.partial(jax.named_call, name="solve")
+    def solve(d, q, v, w):
         M = d._impl.M
         qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_applied
         # spd_solve, not jax.scipy's LAPACK Cholesky: see envs/newton.py (a CPU deadlock).
@@ -407,6 +412,12 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
         qacc_e = spd_solve(M + damp, qfrc_smooth + qfrc_c)
         v = v + h * qacc_e
         return q + h * v, v, qacc
+
+    def substep(mx, d_base, q, v, w):
+        d = d_base.replace(qpos=q, qvel=v)
+        for stage in (kinematics, com_pos, crb, contacts, constraints, com_vel, passive_forces, rne, weld_jdot):
+            d = stage(mx, d)
+        return solve(d, q, v, w)
 
     return substep
 

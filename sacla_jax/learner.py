@@ -207,25 +207,30 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         # the Lie derivative, a' ~ pi(x') for the critic target and, by its VJP, the actor
         # loss's gradient. Same distributions as three separate forwards, fewer and larger
         # matmuls (a 512-row matmul costs little more than a 256-row one on the CPU).
-        pi_x, pi_next, pi_vjp = actor_forward(nets, p.actor, x, batch.next_obs)
+        pi_x, pi_next, pi_vjp = jax.named_call(actor_forward, name="actor_forward")(nets, p.actor, x, batch.next_obs)
         # On-policy Lie derivative from off-policy states: u ~ pi(x), x~' ~ f_xi(x, u).
         u = jax.lax.stop_gradient(tanh_gaussian(*pi_x).sample(seed=k_pi))
 
-        nlf_params, nlf_opt, nlf_loss, lie_old, v_old = _nlf_step(
-            nets, p, opt, hp, x, g, _wm_draws(nets, config, p.wm, x, u, k_noise)
-        )
-        wm_params, wm_opt, wm_loss = _wm_step(nets, p, opt, hp, batch)
+        with jax.named_scope("nlf_update"):
+            nlf_params, nlf_opt, nlf_loss, lie_old, v_old = _nlf_step(
+                nets, p, opt, hp, x, g, _wm_draws(nets, config, p.wm, x, u, k_noise)
+            )
+        wm_params, wm_opt, wm_loss = jax.named_call(_wm_step, name="wm_update")(nets, p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
-        lie, _, v_g = lyapunov.lie_terms(
-            _v_fn(nets, nlf_params), x, g, _wm_draws(nets, config, wm_params, x, u, k_noise)
-        )
-        reward = jax.lax.stop_gradient(lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P))
+        with jax.named_scope("shaped_reward"):
+            lie, _, v_g = lyapunov.lie_terms(
+                _v_fn(nets, nlf_params), x, g, _wm_draws(nets, config, wm_params, x, u, k_noise)
+            )
+            reward = jax.lax.stop_gradient(lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P))
         pi_next = jax.lax.stop_gradient(pi_next)
-        critic_params, critic_opt, critic_loss = _critic_step(nets, p, opt, hp, batch, reward, pi_next, k_next)
-        actor_params, actor_opt, actor_loss, logp = _actor_step(nets, p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
-        log_alpha, alpha_opt = _alpha_step(p, opt, hp, logp, target_entropy)
+        critic_params, critic_opt, critic_loss = jax.named_call(_critic_step, name="critic_update")(
+            nets, p, opt, hp, batch, reward, pi_next, k_next)
+        actor_params, actor_opt, actor_loss, logp = jax.named_call(_actor_step, name="actor_update")(
+            nets, p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
+        log_alpha, alpha_opt = jax.named_call(_alpha_step, name="alpha_update")(p, opt, hp, logp, target_entropy)
         # 6. Target networks (Polyak).
-        critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
+        with jax.named_scope("target_update"):
+            critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
 
         new_state = LearnerState(
             Params(actor_params, critic_params, critic_target, nlf_params, wm_params, log_alpha),

@@ -116,24 +116,26 @@ def make_run_step(config: Config, env, nets, update):
     def run_step(rs: RunState, step) -> tuple[RunState, dict]:
         key, k_act, k_batch, k_update = jax.random.split(rs.key, 4)
         obs = rs.env_state.obs
-        policy_action = nets.actor.apply(rs.learner.params.actor, obs).sample(seed=k_act)
-        random_action = jax.random.uniform(k_act, (action_size,), minval=-1.0, maxval=1.0)
-        action = jnp.where(step < config.learning_starts, random_action, policy_action)
-        env_state = env.step(rs.env_state, action)
+        with jax.named_scope("act"):  # stage names for experiments/gpu/profile.py
+            policy_action = nets.actor.apply(rs.learner.params.actor, obs).sample(seed=k_act)
+            random_action = jax.random.uniform(k_act, (action_size,), minval=-1.0, maxval=1.0)
+            action = jnp.where(step < config.learning_starts, random_action, policy_action)
+        env_state = jax.named_call(env.step, name="env_step")(rs.env_state, action)
         info = env_state.info
         transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
-        buffer = buffer_add(rs.buffer, transition)
-
-        # Gradient steps start once `learning_starts` transitions are stored (SB3). A select,
-        # not a lax.cond: the update is needed on every step after the first hundred anyway,
-        # and on a GPU a cond costs a device-to-host sync per step.
-        batch = buffer_sample(buffer, k_batch, config.batch_size)
-        updated, metrics = update(rs.learner, batch, rs.hp, k_update)
+        with jax.named_scope("buffer"):
+            buffer = buffer_add(rs.buffer, transition)
+            # Gradient steps start once `learning_starts` transitions are stored (SB3). A
+            # select, not a lax.cond: the update is needed on every step after the first
+            # hundred anyway, and on a GPU a cond costs a device-to-host sync per step.
+            batch = buffer_sample(buffer, k_batch, config.batch_size)
+        updated, metrics = jax.named_call(update, name="update")(rs.learner, batch, rs.hp, k_update)
         learning = step + 1 >= config.learning_starts
-        metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
-        health = check_health(rs.health, step, metrics, info["next_obs"])
-        keep_new = learning & ~health.failed
-        learner = jax.tree_util.tree_map(lambda new, old: jnp.where(keep_new, new, old), updated, rs.learner)
+        with jax.named_scope("keep_healthy"):
+            metrics = jax.tree_util.tree_map(lambda m: jnp.where(learning, m, 0.0), metrics)
+            health = check_health(rs.health, step, metrics, info["next_obs"])
+            keep_new = learning & ~health.failed
+            learner = jax.tree_util.tree_map(lambda new, old: jnp.where(keep_new, new, old), updated, rs.learner)
         metrics = {
             **metrics,
             "episode_return": info["last_return"],

@@ -272,6 +272,15 @@ def test_step_calls_no_lapack(env, fns):
     assert 'custom_call_target="lapack' not in hlo
 
 
+def test_step_names_its_physics_stages_for_the_gpu_profile(env, fns):
+    """experiments/gpu/profile.py sums a Fetch step's kernels by physics stage: each stage
+    of make_step must carry its name into the program."""
+    from experiments.gpu.profile import PHYSICS_STAGES, stages_named
+
+    state = fns["reset"](jax.random.PRNGKey(0))
+    assert set(PHYSICS_STAGES) <= stages_named(fns["step"].lower(state, jnp.zeros(env.action_size)))
+
+
 @pytest.mark.slow  # about 50 s: compiles and steps 4,096 states in a subprocess
 def test_large_batch_step_does_not_deadlock():
     """4096 Fetch steps in one call (as the ROA true estimator does for 8 runs x 512 points).

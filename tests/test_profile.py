@@ -5,7 +5,17 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments.gpu.profile import device_kernels, hlo_instructions, kernel_kind, kernel_table
+from experiments.gpu.profile import (
+    PHYSICS_STAGES,
+    STAGES,
+    device_kernels,
+    hlo_instructions,
+    kernel_kind,
+    kernel_table,
+    stage_of,
+    stage_table,
+    stages_named,
+)
 
 
 def _trace():
@@ -84,3 +94,39 @@ def test_same_results_names_every_leaf_that_differs():
     out = differences(a, b)
     assert out[:2] == ["['k']: only in one file", "['x']: only in one file"]
     assert len(out) == 3 and out[2].startswith("['w']: differs, largest gap 9.54e-07")
+
+
+def test_stage_of_looks_through_transformations_and_keeps_the_chain():
+    body = "jit(run_chunk)/while/body/closed_call/"
+    assert stage_of(body + "vmap(env_step)/while/body/kinematics/add") == "env_step/kinematics"
+    assert stage_of(body + "vmap(update)/transpose(jvp(critic_update))/vmap(jvp(TwinCritic))/Dense_1/dot_general") \
+        == "update/critic_update"
+    assert stage_of(body + "vmap(jit(_where))/select_n") == "unnamed"
+    assert stage_of("") == "unnamed"
+    # A scope that is not a stage is skipped, and a repeated one counts once.
+    assert stage_of(body + "vmap(update)/jit(_normal)/vmap(update)/wm_update/add") == "update/wm_update"
+
+
+def test_stage_table_sums_kernels_by_the_stage_of_their_instruction():
+    hlo = {
+        "loop_add_fusion_1": ("f32[20,14]", "jit(run_chunk)/while/body/vmap(env_step)/kinematics/add"),
+        "gemm_fusion_dot_3": ("f32[20,256,256]", "jit(run_chunk)/while/body/vmap(update)/critic_update/dot"),
+    }
+    kernels = [("loop_add_fusion_1", 3.0), ("loop_add_fusion_1", 5.0), ("gemm_fusion_dot_3", 10.0),
+               ("memcpy32_post", 2.0)]
+    assert stage_table(kernels, steps=2, hlo=hlo) == [
+        ("update/critic_update", 5.0, 0.5), ("env_step/kinematics", 4.0, 1.0), ("unknown", 1.0, 0.5),
+    ]
+
+
+def test_the_training_step_names_every_stage_it_runs():
+    from sacla_jax.config import preset
+    from sacla_jax.trainer import make_train, run_keys
+    from tests.conftest import TINY
+
+    config = preset("pendulum", methods=("sacla:0.5",), seeds=1, **TINY)
+    trainer = make_train(config)
+    state = jax.eval_shape(trainer.init, run_keys(config))
+    named = stages_named(trainer.run_chunk.lower(state, 2))
+    # The pendulum runs MJX's own step; the Fetch physics stages are tested with its env.
+    assert set(STAGES) - set(PHYSICS_STAGES) <= named

@@ -5,7 +5,9 @@ steps, summed per kernel (HLO op) from the trace the JAX profiler writes.
 
 Prints, per traced step: the wall time, the summed device-kernel time (their difference
 is launch latency and idle gaps when the step is latency-bound), the number of kernels,
-the time by kind (matmul, copy, other) and the top kernels by total time, each with the
+the time by kind (matmul, copy, other), the time by stage (the step's named scopes, see
+STAGES: acting, the env step with each Fetch physics stage, the buffer, each update) and
+the top kernels by total time, each with the
 shape and the JAX operation of its HLO instruction (a fusion kernel carries its
 instruction's name), read from the compiled program; `--hlo FILE` also writes that
 program's text. On the CPU the trace holds no per-kernel device events, and it says so.
@@ -84,6 +86,44 @@ def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+# The named scopes of the training step, in the order a step runs them: those of
+# trainer.make_run_step and learner.make_update, and the Fetch substep's physics stages
+# (envs/fetch_reach.make_step; the pendulum runs MJX's own step, with MJX's names).
+PHYSICS_STAGES = ("kinematics", "com_pos", "crb", "contacts", "constraints", "com_vel", "passive", "rne",
+                  "weld_jdot", "solve")
+STAGES = ("act", "env_step", *PHYSICS_STAGES, "buffer", "update", "actor_forward", "nlf_update", "wm_update",
+          "shaped_reward", "critic_update", "actor_update", "alpha_update", "target_update", "keep_healthy")
+
+_WRAPPER = re.compile(r"^(?:[\w.]+\()+|\)+$")
+
+
+def stage_of(op_name: str) -> str:
+    """The chain of STAGES names in a JAX op_name, e.g. "env_step/kinematics" for
+    ".../vmap(env_step)/while/body/kinematics/..."; transformation wrappers such as
+    vmap(...) or transpose(jvp(...)) are looked through. "unnamed" where none is."""
+    found = [part for part in (_WRAPPER.sub("", c) for c in op_name.split("/")) if part in STAGES]
+    return "/".join(dict.fromkeys(found)) or "unnamed"
+
+
+def stages_named(lowered) -> set[str]:
+    """The STAGES that a lowered (not yet compiled) program's op names carry."""
+    names = re.findall(r'loc\("([^"]+)"', lowered.as_text(debug_info=True))
+    return {stage for name in names for stage in stage_of(name).split("/")} - {"unnamed"}
+
+
+def stage_table(kernels: list[tuple[str, float]], steps: int, hlo: dict) -> list[tuple[str, float, float]]:
+    """(stage, us/step, kernels/step) by stage_of each kernel's HLO op, largest first. A
+    fusion kernel counts for the stage of the instruction it is named after; kernels the
+    program text does not name (copies, library calls) are "unknown"."""
+    total = collections.Counter()
+    count = collections.Counter()
+    for name, dur in kernels:
+        stage = stage_of(hlo[name][1]) if name in hlo else "unknown"
+        total[stage] += dur
+        count[stage] += 1
+    return [(stage, t / steps, count[stage] / steps) for stage, t in total.most_common()]
+
+
 def kernel_table(kernels: list[tuple[str, float]], steps: int, top: int, hlo: dict | None = None) -> dict:
     """Per-step totals and the top ops of a trace of `steps` training steps; `hlo`
     (hlo_instructions) names each op's shape and JAX operation where it knows the op."""
@@ -150,7 +190,9 @@ def main(argv=None) -> int:
     with gzip.open(traces[0]) as f:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
-    table = kernel_table(device_kernels(events), args.steps, args.top, hlo_instructions(hlo_text))
+    kernels, hlo = device_kernels(events), hlo_instructions(hlo_text)
+    table = kernel_table(kernels, args.steps, args.top, hlo)
+    table["by_stage"] = stage_table(kernels, args.steps, hlo)
     table.update(env=args.env, runs=args.runs, precision=args.precision, sac_dtype=args.sac_dtype,
                  device=jax.devices()[0].device_kind, wall_us_per_step=wall / args.steps * 1e6)
     print(f"# profile: {args.env}, {args.runs} runs, precision {args.precision}, SAC in {args.sac_dtype}, "
@@ -160,6 +202,9 @@ def main(argv=None) -> int:
     if not table["top"]:
         print("no device kernel events in the trace (the CPU backend records none)")
     print("by kind (us/step): " + ", ".join(f"{k} {v:,.0f}" for k, v in table["by_kind_us_per_step"].items()))
+    print("\n| stage | us/step | kernels/step |\n| --- | ---: | ---: |")
+    for stage, us, n in table["by_stage"]:
+        print(f"| {stage} | {us:,.1f} | {n:,.1f} |")
     print("\n| op | us/step | calls/step | shape | JAX op |\n| --- | ---: | ---: | --- | --- |")
     for row in table["top"]:
         jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]

@@ -392,9 +392,8 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
     kinematics = jax.named_call(smooth.kinematics, name="kinematics")
     com_pos = jax.named_call(smooth.com_pos, name="com_pos")
     crb = jax.named_call(smooth.crb, name="crb")
-    contacts = jax.named_call(
-        (lambda mx, d: collision_driver.collision(mx, d)) if table is None else (lambda mx, d: table(d)),
-        name="contacts")
+    contacts = jax.named_call(collision_driver.collision if table is None else (lambda mx, d: table(d)),
+                              name="contacts")
     constraints = jax.named_call(constraint.make_constraint, name="constraints")
     com_vel = jax.named_call(smooth.com_vel, name="com_vel")
     passive_forces = jax.named_call(passive.passive, name="passive")

@@ -2,10 +2,10 @@
 slide joints only.
 
 MJX walks the body tree one depth level at a time, gathering each level's parents and
-scattering its results; Fetch is a chain, so each of its levels holds one or two bodies and
-the walk is dozens of small gathers and scatters per substep. Here each body's frame is
-computed from its parent's in straight-line code (the model is static), so XLA can fuse
-the whole chain; the arithmetic is MJX's, in the same order.
+scattering its results; Fetch is nearly a chain, so its levels hold one or two bodies each
+and every level is a small gather and scatter. Here each body's frame is computed from its
+parent's in straight-line code (the model is static), so XLA may fuse the whole chain. The
+formulas are MJX's; on Fetch the frames agree with MJX's within 1e-7.
 """
 
 from __future__ import annotations

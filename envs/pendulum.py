@@ -24,6 +24,13 @@ from envs.newton import newton, spd_solve
 XML_PATH = Path(__file__).parent / "assets" / "pendulum" / "inverted_pendulum.xml"
 
 
+def _drop_factor(d):
+    """d without MJX's factor of M: this env never reads it (spd_solve replaces it), and
+    left in a state or a loop's carry it would keep one LAPACK Cholesky per forward alive
+    (see envs/newton.py)."""
+    return d.tree_replace({"_impl.qLD": jnp.zeros_like(d._impl.qLD)})
+
+
 class InvertedPendulum(Env):
     """InvertedPendulum-v4 on MJX. Equilibrium g: theta = theta_dot = 0, cart kept as is."""
 
@@ -36,9 +43,17 @@ class InvertedPendulum(Env):
     # and velocity are not part of the task, so g keeps them from the state itself.
     equilibrium_columns = (1, 3)
 
-    def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled"):
+    def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled",
+                 loops: bool | None = None):
         if solver not in ("unrolled", "mjx"):
             raise ValueError(f"solver must be 'unrolled' or 'mjx', got {solver!r}")
+        if loops not in (None, True, False):
+            raise ValueError(f"loops must be None, True or False, got {loops!r}")
+        # The 2 substeps x 4 RK4 stages as XLA loops (True) or as one straight-line program of
+        # 8 forward passes (False). None: loops on the CPU, where XLA's compile time grows with
+        # the copies (8 forwards: 27 s for the vmapped step; loops: 2 forwards, see
+        # `_step_loops`), straight-line elsewhere, so that a GPU runs no loop per substep.
+        self.loops = loops
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
         # The only constraints are the two joint limits: Newton is exact in one step without
         # an active limit and, measured against Gymnasium over the parity sequences, gives
@@ -96,8 +111,11 @@ class InvertedPendulum(Env):
     def step(self, state: State, action: jax.Array) -> State:
         ctrl = jnp.clip(action, -1.0, 1.0) * self.action_scale
         data = state.pipeline_state.replace(ctrl=ctrl)
-        for _ in range(self.frame_skip):  # unrolled: a loop here would be a GPU sync per substep
-            data = self._physics_step(data)
+        if self._use_loops():
+            data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self._physics_step(d), data)
+        else:
+            for _ in range(self.frame_skip):
+                data = self._physics_step(data)
         obs = self._obs(data)
         steps = state.info["steps"] + 1
         terminated = jnp.logical_or(~jnp.all(jnp.isfinite(obs)), jnp.abs(obs[1]) > self.theta_limit)
@@ -133,7 +151,8 @@ class InvertedPendulum(Env):
         return d.replace(qacc=qacc, qfrc_constraint=qfrc_constraint)
 
     def _unrolled_step(self, d):
-        """mjx.step with the RK4 integrator (MJX's `rungekutta4`, stage by stage), loop-free.
+        """mjx.step with the RK4 integrator (MJX's `rungekutta4`, stage by stage), with no
+        while loop but, with `loops`, the one over the last 3 stages.
 
         Only slide and hinge joints, so positions integrate as qpos + h qvel."""
         h = self.mj_model.opt.timestep
@@ -141,18 +160,32 @@ class InvertedPendulum(Env):
         stage_time = np.tril(mjx_forward._RK4_A).sum(axis=0) * h
         d = d0 = self._forward(d)
         qvel, qacc, act_dot = (b[0] * x for x in (d0.qvel, d0.qacc, d0.act_dot))
-        kqvel = d0.qvel
-        for i in range(3):
-            d = d.replace(qpos=d0.qpos + h * a[i] * kqvel, qvel=d0.qvel + h * a[i] * d.qacc,
-                          act=d0.act + h * a[i] * d.act_dot, time=d0.time + stage_time[i])
+
+        def stage(ha, t, bi, carry):
+            """One of RK4's last 3 stages, i: coefficients h a[i], stage_time[i], b[i+1]."""
+            d, qvel, qacc, act_dot = carry
+            d = d.replace(qpos=d0.qpos + ha * d.qvel, qvel=d0.qvel + ha * d.qacc,
+                          act=d0.act + ha * d.act_dot, time=d0.time + t)
             kqvel = d.qvel
-            d = self._forward(d)
-            qvel, qacc, act_dot = qvel + b[i + 1] * kqvel, qacc + b[i + 1] * d.qacc, act_dot + b[i + 1] * d.act_dot
+            d = _drop_factor(self._forward(d))
+            return d, qvel + bi * kqvel, qacc + bi * d.qacc, act_dot + bi * d.act_dot
+
+        # (A loop carries d: with the factor left in, the loop would keep it alive.)
+        carry = (_drop_factor(d), qvel, qacc, act_dot)
+        if self._use_loops():
+            # The float32 coefficients the straight-line form gets (jax rounds its numpy
+            # float64 scalars to float32 with x64 off).
+            ha, t, bi = (jnp.asarray(c, jnp.float32) for c in (h * a, stage_time, b[1:]))
+            carry = jax.lax.fori_loop(0, 3, lambda i, c: stage(ha[i], t[i], bi[i], c), carry)
+        else:
+            for i in range(3):
+                carry = stage(h * a[i], stage_time[i], b[i + 1], carry)
+        d, qvel, qacc, act_dot = carry
         d = d.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
-        # This env never reads MJX's factor of M (spd_solve replaces it); left in the state,
-        # it would keep one LAPACK Cholesky per step alive (see envs/newton.py).
-        d = d.tree_replace({"_impl.qLD": jnp.zeros_like(d._impl.qLD)})
         return mjx_forward._advance(self.mjx_model, d, act_dot, qacc, qvel)
+
+    def _use_loops(self) -> bool:
+        return jax.default_backend() == "cpu" if self.loops is None else self.loops
 
     @staticmethod
     def _obs(data) -> jax.Array:

@@ -131,16 +131,25 @@ def test_unrolled_solver_matches_mjx_step(pendulum):
     rng = np.random.default_rng(0)
     obs = jnp.asarray(rng.uniform([-1.05, -1.7, -3, -5], [1.05, 1.7, 3, 5], (256, 4)), jnp.float32)
     action = jnp.asarray(rng.uniform(-1, 1, (256, 1)), jnp.float32)
-    ours = jax.jit(jax.vmap(lambda o, a: pendulum.step(pendulum.reset_to(o), a).obs))(obs, action)
-    theirs = jax.jit(jax.vmap(lambda o, a: reference.step(reference.reset_to(o), a).obs))(obs, action)
+    # Both forms of ours: with XLA loops (the CPU's default) and straight-line (a GPU's).
+    straight = InvertedPendulum(loops=False)
+    assert pendulum._use_loops() and not straight._use_loops()
+
+    def one_step(env):
+        return jax.jit(jax.vmap(lambda o, a: env.step(env.reset_to(o), a).obs))(obs, action)
+
+    theirs = one_step(reference)
     on_limit = (np.abs(obs[:, 0]) > 0.95) | (np.abs(obs[:, 1]) > 1.5)
     assert on_limit.sum() > 30  # the sample does exercise the limit constraints
-    # Measured: 1.0e-4 (a velocity, on a limit: float32 solves of an active limit differ
-    # in the last bits, as against C MuJoCo, see TOL_ON_LIMIT), 2.4e-7 off the limits.
-    np.testing.assert_allclose(ours, theirs, atol=3e-4)
-    np.testing.assert_allclose(ours[~on_limit], theirs[~on_limit], atol=2e-6)
+    for ours in (one_step(pendulum), one_step(straight)):
+        # Measured: 1.0e-4 (a velocity, on a limit: float32 solves of an active limit differ
+        # in the last bits, as against C MuJoCo, see TOL_ON_LIMIT), 2.4e-7 off the limits.
+        np.testing.assert_allclose(ours, theirs, atol=3e-4)
+        np.testing.assert_allclose(ours[~on_limit], theirs[~on_limit], atol=2e-6)
     with pytest.raises(ValueError, match="solver"):
         InvertedPendulum(solver="cg")
+    with pytest.raises(ValueError, match="loops"):
+        InvertedPendulum(loops="yes")
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 10])

@@ -49,10 +49,11 @@ class InvertedPendulum(Env):
             raise ValueError(f"solver must be 'unrolled' or 'mjx', got {solver!r}")
         if loops not in (None, True, False):
             raise ValueError(f"loops must be None, True or False, got {loops!r}")
-        # The 2 substeps x 4 RK4 stages as XLA loops (True) or as one straight-line program of
-        # 8 forward passes (False). None: loops on the CPU, where XLA's compile time grows with
-        # the copies (8 forwards: 27 s for the vmapped step; loops: 2 forwards, see
-        # `_step_loops`), straight-line elsewhere, so that a GPU runs no loop per substep.
+        # The 2 substeps x 4 RK4 stages as XLA loops (True: 2 forward passes in the program)
+        # or straight-line (False: 8, the whole state bit for bit as before loops existed).
+        # None: loops on the CPU, where XLA's compile time grows with the copies (the
+        # vmapped step: 20.2 s against 7.9 s on a 2-core CPU), straight-line elsewhere, as
+        # a GPU's loop iteration waits on the host for its trip test.
         self.loops = loops
         self.mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
         # The only constraints are the two joint limits: Newton is exact in one step without

@@ -26,8 +26,12 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 	@echo ">> environment ready"
 
+# Two workers, one test file each at a time: a file's compiled functions are module fixtures,
+# so splitting a file would compile them twice. 1.5x on 2 cores (5:18 -> 3:31, session 21).
+# TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

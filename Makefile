@@ -33,6 +33,8 @@ TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
+# One process: its two learning tests keep both cores busy, and two workers took 24:18
+# against 24:10 (session 21).
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 

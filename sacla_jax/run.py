@@ -311,7 +311,8 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
         while step < config.total_steps:
             n = min(config.log_every, config.total_steps - step)
             state, metrics = trainer.run_chunk(state, n)
-            rows = summarize_chunk(metrics, step + n >= config.learning_starts, len(runs))  # waits for the chunk
+            # chunk step i learns when step + i + 1 >= learning_starts (trainer.make_run_step)
+            rows = summarize_chunk(metrics, config.learning_starts - 1 - step, len(runs))  # waits for the chunk
             step += n
             first = first or (step, time.perf_counter())
             _mark_failures(rows, state)

@@ -226,15 +226,17 @@ def _make_train(config: Config, env) -> Trainer:
     )
 
 
-def summarize_chunk(metrics: dict, learning_started: bool, num_runs: int) -> list[dict]:
+def summarize_chunk(metrics: dict, first_learning_index: int, num_runs: int) -> list[dict]:
     """Per-run means over a chunk of stacked step metrics [T, R] (host side); padding
-    runs beyond num_runs are dropped."""
+    runs beyond num_runs are dropped. Update metrics average the chunk's steps from index
+    first_learning_index on (the steps before learning_starts log zeros, which would dilute
+    the first learning chunk's means), and are NaN when no step of the chunk learned."""
     host = jax.device_get(metrics)
+    start = max(0, first_learning_index)
     rows = []
     for r in range(num_runs):
-        row = {name: float(host[name][:, r].mean()) for name in METRIC_NAMES}
-        if not learning_started:
-            row = {name: float("nan") for name in METRIC_NAMES}
+        learned = {name: host[name][start:, r] for name in METRIC_NAMES}
+        row = {name: float(v.mean()) if v.size else float("nan") for name, v in learned.items()}
         row["episode_return"] = float(host["episode_return"][-1, r])
         row["episode_length"] = float(host["episode_length"][-1, r])
         row["episodes"] = int(host["episode_done"][:, r].sum())

@@ -62,6 +62,25 @@ def test_run_directory_contents(tiny_run):
     assert summary["wall_s"] == segment["wall_s"] and summary["segments"] == [segment]
 
 
+def test_first_learning_chunk_averages_only_the_steps_that_learned(tiny_run):
+    from sacla_jax.learner import METRIC_NAMES
+    from sacla_jax.trainer import summarize_chunk
+
+    # 10 steps x 2 runs; steps 0-3 logged zeros before learning, later steps 1 + run index
+    stacked = {name: np.concatenate([np.zeros((4, 2)), np.ones((6, 2)) + [0, 1]]) for name in METRIC_NAMES}
+    stacked.update(episode_return=np.zeros((10, 2)), episode_length=np.zeros((10, 2)))
+    stacked["episode_done"] = np.zeros((10, 2), bool)
+    rows = summarize_chunk(stacked, 4, 2)
+    assert [rows[r]["critic_loss"] for r in (0, 1)] == [1.0, 2.0]
+    assert summarize_chunk(stacked, -50, 2)[0]["alpha"] == pytest.approx(0.6)  # all 10 learned
+    assert np.isnan(summarize_chunk(stacked, 10, 2)[0]["alpha"])  # none learned
+    # in the tiny run, steps 99-149 of the first chunk learned: after 51 small steps from
+    # init_alpha = 1, alpha is still near 1 (diluted by the 99 zeros it would read 0.34)
+    first = [json.loads(line) for line in (tiny_run / "metrics.jsonl").read_text().splitlines()][:4]
+    for row in first:
+        assert 0.95 < row["alpha"] <= 1.0
+
+
 def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     # An interruption after the step-150 checkpoint: the later checkpoint and summary
     # never got written, and metrics.jsonl has rows past the checkpoint to discard.

@@ -153,9 +153,18 @@ def test_export_and_load_round_trip(tiny_run, tmp_path):
     actor = jax.tree_util.tree_map(lambda x: x[3], state.runs.learner.params.actor)
     expected = deterministic_action(trainer.nets.actor.apply(actor, obs))
     np.testing.assert_allclose(model.policy(obs), expected, atol=1e-6)
-    assert np.all(np.asarray(model.V(obs)) > 0)
-    mean, std = model.wm(obs, jnp.zeros((2, 1)))
-    assert mean.shape == (2, 4) and np.all(np.asarray(std) > 0)
+    # V and the WM are run 3's own (run 2 is the other sacla:0.5 seed: its nets differ)
+    params = state.runs.learner.params
+    nets = trainer.nets
+    g = trainer.env.equilibrium(obs)
+    action = jnp.array([[0.5], [-0.3]])
+    for r, close in ((3, True), (2, False)):
+        run = jax.tree_util.tree_map(lambda x, r=r: x[r], params)
+        v = nets.nlf.apply(run.nlf, obs, g)
+        mean, log_std = nets.wm.apply(run.wm, obs, action)
+        wm_mean, wm_std = model.wm(obs, action)
+        for got, want in ((model.V(obs), v), (wm_mean, mean), (wm_std, jnp.exp(log_std))):
+            assert np.allclose(got, want, rtol=1e-5, atol=1e-7) == close
     with pytest.raises(FileExistsError):
         export_run(tiny_run, out)
     with pytest.raises(ValueError, match="run: 9 out of range"):

@@ -226,3 +226,42 @@ def test_tensorboard_event_files_per_run(tmp_path):
         events = list(folder.glob("events.out.tfevents.*"))
         assert len(events) == 1 and events[0].stat().st_size > 200
         assert b"critic_loss" in events[0].read_bytes() and b"episode_return" in events[0].read_bytes()
+
+
+def test_three_runs_on_two_devices_pad_to_four_and_report_three(tiny_run, tmp_path):
+    # 3 runs over the 2 host devices of a 2-core machine are padded with a copy of run 2;
+    # run 2 diverges (critic_lr 1e38), and its copy must not be reported anywhere.
+    from sacla_jax.export import export_run, load_run_state, read_export
+
+    if len(jax.devices()) < 2:
+        pytest.skip("needs 2 host devices (sacla_jax exposes one per core)")
+    config = preset("pendulum", methods=("sac",), seeds=1, sweep=(("critic_lr", (3e-4, 1e-3, 1e38)),), **TINY)
+    trainer = make_train(config)
+    assert (trainer.mesh.devices.size, trainer.num_padded) == (2, 4)
+    out = tmp_path / "odd"
+    logged = []
+    summary = train(config, out, progress=False, log=logged.append)
+
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["run"] for r in rows] == [0, 1, 2, 0, 1, 2]
+    assert [r["failed"] for r in rows[3:]] == [False, False, True]
+    failed = rows[-1]
+    assert config.learning_starts <= failed["failed_step"] <= 150
+    assert failed["failed_quantity"] in ("critic_loss", "actor_loss", "shaped_reward")
+    assert [f["run"] for f in summary["failed_runs"]] == [2] and summary["runs"] == len(summary["final"]) == 3
+    assert json.loads((out / "summary.json").read_text())["failed_runs"] == summary["failed_runs"]
+    assert sum("FAILED" in line for line in logged) == 1 and "run 2 (sac critic_lr=1e+38" in "".join(logged)
+
+    # the failed run's updates stopped: its parameters at 150 and 300 are the same, finite
+    _, _, at_150, _ = load_run_state(out, 150)
+    _, _, at_300, _ = load_run_state(out)
+    for a, b in zip(*(jax.tree_util.tree_leaves(s.runs.learner.params) for s in (at_150, at_300)), strict=True):
+        np.testing.assert_array_equal(a[2], b[2])
+        assert np.all(np.isfinite(b[2]))
+    # run 0 is tiny_run's run 0 (sac, seed 0, the default critic_lr): padding changed nothing
+    _, _, tiny, _ = load_run_state(tiny_run)
+    for a, b in zip(*(jax.tree_util.tree_leaves(s.runs.learner.params) for s in (at_300, tiny)), strict=True):
+        np.testing.assert_allclose(a[0], b[0], atol=1e-5, rtol=1e-5)
+    # the export holds the 3 runs
+    _, runs, tree, _ = read_export(export_run(out, tmp_path / "export"))
+    assert len(runs) == 3 and {x.shape[0] for x in jax.tree_util.tree_leaves(tree)} == {3}

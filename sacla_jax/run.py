@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from sacla_jax.checkpoint import latest_step, restore_state, save_state, write_json_atomic
+from sacla_jax.checkpoint import latest_step, restore_state, save_state, write_json_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.segments import SegmentsError, append_segment, describe, read_segments, segment_record
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
@@ -67,7 +67,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
     if not path.is_file():
         return
     kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    path.write_text("".join(line + "\n" for line in kept))
+    write_text_atomic(path, "".join(line + "\n" for line in kept))  # a kill here keeps the old file
 
 
 class Progress:

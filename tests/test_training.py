@@ -265,3 +265,47 @@ def test_three_runs_on_two_devices_pad_to_four_and_report_three(tiny_run, tmp_pa
     # the export holds the 3 runs
     _, runs, tree, _ = read_export(export_run(out, tmp_path / "export"))
     assert len(runs) == 3 and {x.shape[0] for x in jax.tree_util.tree_leaves(tree)} == {3}
+
+
+def test_a_half_written_checkpoint_is_passed_over_on_resume(tiny_run, tmp_path):
+    # Killed while writing checkpoint 300: orbax's temporary folder is all there is of it.
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    shutil.rmtree(copy / "checkpoints" / "300")
+    (copy / "summary.json").unlink()
+    partial = copy / "checkpoints" / "300.orbax-checkpoint-tmp-1765000000"
+    (partial / "default").mkdir(parents=True)
+    (partial / "default" / "_METADATA").write_text('{"tree_metadata": {".runs.buf')  # cut short
+    assert latest_step(copy / "checkpoints") == 150
+    train(None, copy, resume=True, **quiet)
+    assert latest_step(copy / "checkpoints") == 300
+    assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
+def test_atomic_writes_keep_the_old_file_when_the_rename_fails(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic
+    from sacla_jax.run import _truncate_metrics
+
+    metrics = tmp_path / "metrics.jsonl"
+    rows = "".join(json.dumps({"step": s, "run": 0}) + "\n" for s in (150, 300))
+    metrics.write_text(rows)
+    write_json_atomic(tmp_path / "summary.json", {"steps": 150})
+    write_npz_atomic(tmp_path / "roa_points.npz", {"v": np.ones(3)})
+
+    def fail(self, target):
+        raise OSError("disk full (simulated)")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(Path, "replace", fail)
+        for write in (lambda: _truncate_metrics(metrics, 150),
+                      lambda: write_json_atomic(tmp_path / "summary.json", {"steps": 300}),
+                      lambda: write_npz_atomic(tmp_path / "roa_points.npz", {"v": np.zeros(3)})):
+            with pytest.raises(OSError, match="simulated"):
+                write()
+    assert metrics.read_text() == rows
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"steps": 150}
+    np.testing.assert_array_equal(np.load(tmp_path / "roa_points.npz")["v"], np.ones(3))
+    _truncate_metrics(metrics, 150)
+    assert [json.loads(line)["step"] for line in metrics.read_text().splitlines()] == [150]

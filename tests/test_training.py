@@ -309,3 +309,23 @@ def test_atomic_writes_keep_the_old_file_when_the_rename_fails(tmp_path, monkeyp
     np.testing.assert_array_equal(np.load(tmp_path / "roa_points.npz")["v"], np.ones(3))
     _truncate_metrics(metrics, 150)
     assert [json.loads(line)["step"] for line in metrics.read_text().splitlines()] == [150]
+
+
+def test_a_non_finite_observation_flags_the_run_at_its_step(pendulum):
+    # The env itself goes wrong (an observation of NaN at the third step of an episode),
+    # before any gradient step: the run is flagged with the quantity "observation".
+    from brax.envs.base import Wrapper
+
+    from sacla_jax.trainer import HEALTH_QUANTITIES
+
+    class NaNAtStep3(Wrapper):
+        def step(self, state, action):
+            state = self.env.step(state, action)
+            return state.replace(obs=jnp.where(state.info["steps"] == 3, jnp.nan, state.obs))
+
+    config = preset("pendulum", methods=("sac",), seeds=1, eval_estimators=(), **TINY)
+    trainer = make_train(config, env=NaNAtStep3(pendulum))
+    state, _ = trainer.run_chunk(trainer.init(run_keys(config)), 10)
+    health = jax.device_get(state.runs.health)
+    assert bool(health.failed[0]) and int(health.step[0]) == 3
+    assert HEALTH_QUANTITIES[int(health.quantity[0])] == "observation"

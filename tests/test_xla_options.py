@@ -30,13 +30,22 @@ def test_the_option_name_and_value_are_ones_xla_parses():
         jax.jit(fn, compiler_options={SCHEDULING_OPTION: "CONCURRENTLY"}).lower(jnp.ones(3)).compile()
 
 
-def test_the_trainer_compiles_with_the_options_it_reports():
+def test_the_trainer_compiles_with_the_options_it_reports(monkeypatch, pendulum):
     # On this CPU the training chunk gets no per-program option, and says so.
+    import sacla_jax.trainer as trainer_module
     from sacla_jax.config import preset
-    from sacla_jax.trainer import make_train
+    from sacla_jax.trainer import make_train, run_keys
     from tests.conftest import TINY
 
-    trainer = make_train(preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY))
+    config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
+    trainer = make_train(config)
     expected = scan_compiler_options(trainer.num_padded // trainer.mesh.size, "cpu")
     assert dict(trainer.compiler_options) == expected == {}
     hash(trainer)  # the in-training evaluation is cached on the trainer
+    # and what scan_compiler_options returns does reach run_chunk's compilation: an
+    # invalid value makes it fail (uncached trainer: the env is passed in)
+    monkeypatch.setattr(trainer_module, "scan_compiler_options", lambda *a: {SCHEDULING_OPTION: "CONCURRENTLY"})
+    bad = make_train(config.replace(seeds=1), env=pendulum)
+    assert dict(bad.compiler_options) == {SCHEDULING_OPTION: "CONCURRENTLY"}
+    with pytest.raises(Exception, match="not a valid enum value"):
+        bad.run_chunk(bad.init(run_keys(bad.config)), 2)

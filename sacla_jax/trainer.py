@@ -125,7 +125,9 @@ def make_run_step(config: Config, env, nets, update):
         transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
         with jax.named_scope("buffer"):
             buffer = buffer_add(rs.buffer, transition)
-            # Gradient steps start once `learning_starts` transitions are stored (SB3). A
+            # Gradient steps start once `learning_starts` transitions are stored: one step
+            # before SB3, which trains once num_timesteps > learning_starts (101 stored).
+            # Kept, so committed results reproduce; it is one gradient step in 200k. A
             # select, not a lax.cond: the update is needed on every step after the first
             # hundred anyway, and on a GPU a cond costs a device-to-host sync per step.
             batch = buffer_sample(buffer, k_batch, config.batch_size)

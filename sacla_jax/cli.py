@@ -56,13 +56,23 @@ def _train_parser(sub) -> None:
     )
 
 
+# Config fields that have their own flag: --set must not name them (the flag would win).
+FLAG_FIELDS = {"env": "--env", "methods": "--methods", "seeds": "--seeds", "seed_offset": "--seed-offset",
+               "total_steps": "--steps", "sweep": "--sweep"}
+
+
 def _parse_value(text: str):
+    """JSON (numbers, lists, strings in quotes), else a float such as nan or inf, else the
+    text itself (a bare string such as nlf_form=quadratic)."""
     import json
 
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
-        return text
+        try:
+            return float(text)
+        except ValueError:
+            return text
     return tuple(value) if isinstance(value, list) else value
 
 
@@ -78,7 +88,10 @@ def cmd_train(args) -> int:
         field, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
-        overrides[field.strip()] = _parse_value(value)
+        field = field.strip()
+        if field in FLAG_FIELDS:  # the flag's value (or its default) would silently win
+            raise ConfigError(f"{field}: set it with {FLAG_FIELDS[field]}, not --set")
+        overrides[field] = _parse_value(value)
     sweep = []
     for item in args.sweep:
         field, sep, values = item.partition("=")

@@ -222,6 +222,8 @@ class Config:
                 isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths
             ):
                 raise ConfigError(f"{name}: need a non-empty tuple of positive ints, got {widths!r}")
+        for name in ("log_std_min", "log_std_max", "wm_min_log_std", "wm_max_log_std"):
+            _finite_float(name, getattr(self, name))
         if not self.log_std_min < self.log_std_max:
             raise ConfigError(
                 f"log_std_min: {self.log_std_min} must be below log_std_max {self.log_std_max}"
@@ -311,6 +313,11 @@ def _positive_float(name: str, value: Any, allow_zero: bool = False) -> None:
         raise ConfigError(f"{name}: must be a number, got {value!r}")
     if value < 0 or (value == 0 and not allow_zero) or math.isinf(value):
         raise ConfigError(f"{name}: must be a positive finite number, got {value}")
+
+
+def _finite_float(name: str, value: Any) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        raise ConfigError(f"{name}: must be a finite number, got {value!r}")
 
 
 def _in_range(name, value, low, high, include_low=True, include_high=True) -> None:

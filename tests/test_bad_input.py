@@ -32,6 +32,17 @@ BAD_CLI = [
     (["train", "--set", "matmul_precision=float64"], "matmul_precision: 'float64'"),
     (["train", "--set", "sac_dtype=float16"], "sac_dtype: 'float16'; allowed: float32, bfloat16"),
     (["train", "--set", "log_std_min=3"], "log_std_min: 3 must be below log_std_max"),
+    (["train", "--set", "wm_min_log_std=1"], "wm_min_log_std: 1 must be below wm_max_log_std 0.5"),
+    (["train", "--set", "wm_max_log_std=nan"], "wm_max_log_std: must be a finite number, got nan"),
+    (["train", "--set", "log_std_min=-inf"], "log_std_min: must be a finite number"),
+    (["train", "--set", "nlf_eps=0"], "nlf_eps: must be a positive finite number, got 0"),
+    (["train", "--set", "init_alpha=inf"], "init_alpha: must be a positive finite number, got inf"),
+    (["train", "--seed-offset", "-1"], "seed_offset: must be >= 0, got -1"),
+    (["train", "--set", "seed_offset=2"], "seed_offset: set it with --seed-offset, not --set"),
+    (["train", "--set", "seeds=5"], "seeds: set it with --seeds, not --set"),
+    (["train", "--set", "total_steps=5000"], "total_steps: set it with --steps, not --set"),
+    (["train", "--set", "max_devices=-1"], "max_devices: must be >= 0, got -1"),
+    (["train", "--set", "buffer_size=0"], "buffer_size: must be >= 1, got 0"),
     (["train", "--resume", "/nonexistent/run"], "no config.json there"),
     (["export", "/nonexistent/run"], "no config.json"),
     (["merge", "out", "/nonexistent/a", "/nonexistent/b"], "RUN: /nonexistent/a does not exist"),
@@ -95,7 +106,7 @@ def test_padded_runs_reload_on_another_mesh(tmp_path):
     import jax.numpy as jnp
     import numpy as np
 
-    from sacla_jax.checkpoint import restore_state, save_state
+    from sacla_jax.checkpoint import CheckpointError, restore_state, save_state
     from sacla_jax.sharding import pad_runs
     from sacla_jax.trainer import TrainState
 
@@ -114,5 +125,5 @@ def test_padded_runs_reload_on_another_mesh(tmp_path):
             assert int(state.step) == 7
     # stored without padding: exactly 5 runs on disk; without num_runs the count must match
     restore_state(tmp_path / "new", TrainState(real, jnp.asarray(0)))
-    with pytest.raises(Exception, match="shape"):
+    with pytest.raises(CheckpointError, match="shape"):
         restore_state(tmp_path / "old", TrainState(real, jnp.asarray(0)))

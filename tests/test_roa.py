@@ -179,12 +179,17 @@ def test_fetch_grids():
 
 
 @pytest.fixture(scope="module")
-def evaluated(tiny_run):
+def evaluated(tiny_run, tmp_path_factory):
+    """A copy of tiny_run, evaluated (tiny_run itself stays as trained for other files)."""
+    import shutil
+
     from sacla_jax.cli import main
 
-    rc = main(["evaluate", str(tiny_run), "--surface-steps", "6", "--surface-samples", "8"])
+    run = tmp_path_factory.mktemp("evaluated") / "tiny"
+    shutil.copytree(tiny_run, run)
+    rc = main(["evaluate", str(run), "--surface-steps", "6", "--surface-samples", "8"])
     assert rc == 0
-    return tiny_run
+    return run
 
 
 def test_cli_evaluate_writes_roa_json(evaluated, capsys):

@@ -138,9 +138,9 @@ def _train_nlf_on_linear_system(form: str, steps: int):
 
 
 def test_nlf_learns_linear_system_structural_form():
-    share, v0 = _train_nlf_on_linear_system("quadratic", 3000)
+    # (V(g) = 0 holds by construction in this form, so only the decrease is learned)
+    share, _ = _train_nlf_on_linear_system("quadratic", 3000)
     assert share >= 0.99, share
-    assert v0 < 1e-6
 
 
 def test_nlf_learns_linear_system_paper_form():

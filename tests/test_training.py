@@ -33,7 +33,8 @@ def test_vmapped_run_equals_run_alone(tiny_run):
     together_params = together.runs.learner.params
     for a, b in zip(pick(together_params, 3), pick(state.runs.learner.params, 0), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
-    # and the methods really differ: the shaped reward is not ignored
+    # and the methods differ (w_r alone would do that; test_update_reference checks the
+    # shaped reward's terms)
     sac_seed1, sacla_seed1 = pick(together_params.actor, 1)[0], pick(together_params.actor, 3)[0]
     assert not np.allclose(sac_seed1, sacla_seed1)
 

@@ -109,6 +109,8 @@ class Config:
     nlf_form: str = "abs"  # "abs": |net(x)| + eps (paper); "quadratic": ||phi(x)-phi(g)||^2 + ...
     nlf_eps: float = 1e-3
     # WM: diagonal Gaussian over the state change x' - x, log-std softly bounded (PETS).
+    # The authors' 1x16 at lr 3e-5 needs about 200k steps for the pendulum one-step error
+    # this one has after 3k (python -m experiments.wm_defaults; README).
     wm_hidden: tuple[int, ...] = (64, 64)
     wm_lr: float = 1e-3
     wm_min_log_std: float = -10.0

@@ -302,6 +302,8 @@ def _check_paths(out: Path, inputs: list[Path], overwrite: bool) -> None:
     if out.exists():
         if not out.is_dir():
             raise ConfigError(f"OUT: {out} exists and is not a folder")
+        if any(out.iterdir()) and not (out / "config.json").is_file():  # not a run: never replaced
+            raise ConfigError(f"OUT: {out} is not empty and holds no run (no config.json); choose another OUT")
         if any(out.iterdir()) and not overwrite:
             raise ConfigError(f"OUT: {out} exists and is not empty; use --overwrite to replace it, or another OUT")
 

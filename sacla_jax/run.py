@@ -49,6 +49,8 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
             raise RunDirError(f"--resume {out}: the run already finished ({saved.total_steps} steps)")
         return saved
     if out.exists() and any(out.iterdir()):
+        if not config_path.is_file():  # --overwrite replaces run directories, nothing else
+            raise RunDirError(f"{out} is not empty and holds no run (no config.json); choose another --out")
         if not overwrite:
             state = "finished" if (out / "summary.json").is_file() else "existing"
             raise RunDirError(

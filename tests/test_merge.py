@@ -397,6 +397,17 @@ def test_out_must_be_empty_unless_overwrite(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "out"]  # no tmp or old folder left
 
 
+def test_overwrite_never_replaces_a_folder_that_holds_no_run(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False)
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "thesis.tex").write_text("years of work")
+    with pytest.raises(ConfigError, match="OUT: .*precious is not empty and holds no run"):
+        merge_dirs(precious, [a, b], overwrite=True)
+    assert (precious / "thesis.tex").read_text() == "years of work"
+
+
 def test_a_failed_write_leaves_no_half_written_out(tmp_path, monkeypatch):
     import sacla_jax.merge as merge
 

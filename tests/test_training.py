@@ -140,6 +140,26 @@ def test_finished_run_is_not_overwritten(tiny_run):
         train(None, tiny_run, resume=True, **quiet)
 
 
+def test_an_existing_run_needs_resume_or_overwrite_and_other_folders_are_never_replaced(tiny_run, tmp_path):
+    from sacla_jax.run import RunDirError, prepare_run_dir
+
+    config = preset("pendulum", **TINY)
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(tiny_run, unfinished)
+    (unfinished / "summary.json").unlink()
+    with pytest.raises(RunDirError, match="holds an existing run; use --resume"):
+        prepare_run_dir(unfinished, config, resume=False, overwrite=False)
+    assert prepare_run_dir(unfinished, config, resume=False, overwrite=True) == config
+    assert sorted(p.name for p in unfinished.iterdir()) == ["config.json", "runs.json"]  # replaced
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "data.csv").write_text("1,2,3")
+    for overwrite in (False, True):
+        with pytest.raises(RunDirError, match="not empty and holds no run"):
+            prepare_run_dir(precious, config, resume=False, overwrite=overwrite)
+    assert (precious / "data.csv").read_text() == "1,2,3"
+
+
 def test_export_and_load_round_trip(tiny_run, tmp_path):
     import sacla_jax
     from sacla_jax.export import export_run, load_run_state

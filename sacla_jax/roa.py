@@ -197,8 +197,12 @@ def roa_core(
         lie = lies[name]
         out[f"lie_{name}"] = lie
         out[f"roa_{name}"] = roa_share(lie)
-        v_here = out["v_true_start"] if name == "true" else v
-        out[f"sublevel_{name}"], out[f"level_{name}"] = sublevel_share(v_here, lie, excluded)
+        if name == "true":  # measured from where the simulator really starts (Fetch: settled)
+            x0 = out["true_start"]
+            v_here, excluded_here = out["v_true_start"], jnp.linalg.norm(x0 - goal_fn(x0), axis=-1) <= eq_tol
+        else:
+            v_here, excluded_here = v, excluded
+        out[f"sublevel_{name}"], out[f"level_{name}"] = sublevel_share(v_here, lie, excluded_here)
     return out
 
 

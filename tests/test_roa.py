@@ -115,6 +115,26 @@ def test_sublevel_on_a_system_whose_roa_is_the_unit_disc():
     assert float(kept["sublevel_true"]) == 0.0  # with the origin counted, nothing is certified
 
 
+def test_true_sublevel_leaves_out_the_point_that_starts_at_the_equilibrium():
+    # The simulator cannot be set exactly (Fetch): here every point starts 0.02 short in x1,
+    # so grid point (0.02, 0) starts at the origin, where LV = 0. That start, not the grid
+    # point (0, 0), is the equilibrium to leave out; then the disc is certified again.
+    points = box_grid(201, 2.0)
+    offset = points[101 * 201 + 100]  # the grid's own (0.02, 0): that point starts at exactly 0
+    np.testing.assert_allclose(offset, [0.02, 0.0], atol=1e-6)
+    disc_step = lambda x: jnp.sum(x**2, -1, keepdims=True) * x
+
+    def transition(x):
+        return x - offset, disc_step(x - offset)
+
+    out = roa.roa_core(points, jax.random.PRNGKey(0), policy=lambda x: jnp.zeros_like(x), v_fn=quadratic_v,
+                       goal_fn=zero_goal, true_transition=transition, estimators=("true",))
+    starts = np.asarray(points) - np.asarray(offset)
+    disc = 100.0 * np.mean(np.sum(starts**2, -1) < 1.0)
+    assert float(out["sublevel_true"]) == pytest.approx(disc, abs=1e-4)
+    assert float(out["sublevel_true"]) == pytest.approx(100 * math.pi / 16, abs=0.5)
+
+
 def test_core_is_vmappable_over_parameters():
     def evaluate(gain, key):
         return roa.roa_core(box_grid(20), key, policy=lambda x: x * gain, v_fn=quadratic_v,

@@ -232,11 +232,26 @@ def copy_figures(src: Path, dst: Path) -> None:
             shutil.copy2(path, dst / path.name)
 
 
+def _env_of(parser, args) -> str:
+    """The grid's env: RUN's own with --report-only (a Fetch run reported as the pendulum
+    would get the pendulum's paper numbers and overwrite pendulum.md), else --env."""
+    if args.report_only is None:
+        return args.env or "pendulum"
+    config = args.report_only / "config.json"
+    if not config.is_file():
+        parser.error(f"--report-only {args.report_only}: no config.json there, so it is not a run directory")
+    env = json.loads(config.read_text())["env"]
+    if args.env not in (None, env):
+        parser.error(f"--env {args.env}: --report-only {args.report_only} is a {env} run")
+    return env
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--env", default="pendulum", choices=sorted(PAPER))
+    parser.add_argument("--env", default=None, choices=sorted(PAPER),
+                        help="default pendulum; with --report-only, RUN's own env")
     parser.add_argument("--steps", type=int, default=None, help="shorten the grid (stated in the report)")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/paper-ENV)")
     parser.add_argument(
@@ -248,6 +263,7 @@ def main(argv=None) -> int:
     parser.add_argument("--train-command", default=None,
                         help="with --report-only: the command that trained and evaluated RUN (recorded)")
     args = parser.parse_args(argv)
+    args.env = _env_of(parser, args)
     import jax
 
     from sacla_jax.cli import main as cli

@@ -593,3 +593,17 @@ def test_paper_report_copies_figures_as_small_palette_pngs(tmp_path):
     assert diff.mean() < 1.0 and np.quantile(diff, 0.999) < 24  # alike to the eye, pixel by pixel
     assert (tmp_path / "out" / "curve.png").stat().st_size < 0.6 * (src / "curve.png").stat().st_size
     assert (tmp_path / "out" / "notes.txt").read_text() == "kept as is"
+
+
+def test_paper_report_only_takes_the_env_of_the_run(tmp_path, capsys):
+    from experiments.paper import main
+
+    run = fake_run(tmp_path / "fetch", env="fetch_reach", evaluated=False, metrics=False)
+    with pytest.raises(SystemExit):
+        main(["--env", "pendulum", "--report-only", str(run), "--results", str(tmp_path / "r.md")])
+    err = capsys.readouterr().err
+    assert "--env pendulum: --report-only" in err and "is a fetch_reach run" in err
+    with pytest.raises(SystemExit):
+        main(["--report-only", str(tmp_path / "nothing")])
+    assert "not a run directory" in capsys.readouterr().err
+    assert not (tmp_path / "r.md").exists()

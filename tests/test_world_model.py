@@ -6,20 +6,9 @@ import numpy as np
 import optax
 
 from envs.wrappers import AutoReset
+from experiments.wm_defaults import collect
 from sacla_jax.networks import WorldModel
 from sacla_jax.world_model import gaussian_log_prob, gaussian_nll
-
-
-def _collect(env, key, steps):
-    def body(carry, _):
-        state, key = carry
-        key, k = jax.random.split(key)
-        action = jax.random.uniform(k, (1,), minval=-1, maxval=1)
-        nxt = env.step(state, action)
-        return (nxt, key), (state.obs, action, nxt.info["next_obs"])
-
-    state = env.reset(key)
-    return jax.jit(lambda c: jax.lax.scan(body, c, None, steps))((state, key))[1]
 
 
 def test_gaussian_log_prob_matches_scipy():
@@ -31,7 +20,7 @@ def test_gaussian_log_prob_matches_scipy():
 
 
 def test_wm_nll_falls_and_one_step_error_is_small(pendulum):
-    obs, act, nxt = _collect(AutoReset(pendulum), jax.random.PRNGKey(0), 6000)
+    obs, act, nxt = collect(AutoReset(pendulum), jax.random.PRNGKey(0), 6000)
     test = slice(5000, None)  # the WM trains on the first 5000 transitions only
     wm = WorldModel((64, 64), 4)
     params = wm.init(jax.random.PRNGKey(1), obs[:1], act[:1])

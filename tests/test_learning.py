@@ -1,7 +1,7 @@
 """Learning: SAC alone reaches a mean episode return of 950 on pendulum within 20k steps
 for at least 2 of 3 seeds, with float32 SAC networks and with bfloat16 ones (sac_dtype)
 (slow: about 7-9 minutes each on 2 CPU cores; `make test-slow`); SACLA(0.5) learns its NLF
-and WM inside the trainer and still balances the pole (about 4 minutes)."""
+and WM inside the trainer and still balances the pole (about 3 minutes)."""
 
 import json
 

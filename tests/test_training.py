@@ -179,11 +179,11 @@ def test_export_and_load_round_trip(tiny_run, tmp_path):
     nets = trainer.nets
     g = trainer.env.equilibrium(obs)
     action = jnp.array([[0.5], [-0.3]])
+    wm_mean, wm_std = model.wm(obs, action)
     for r, close in ((3, True), (2, False)):
         run = jax.tree_util.tree_map(lambda x, r=r: x[r], params)
         v = nets.nlf.apply(run.nlf, obs, g)
         mean, log_std = nets.wm.apply(run.wm, obs, action)
-        wm_mean, wm_std = model.wm(obs, action)
         for got, want in ((model.V(obs), v), (wm_mean, mean), (wm_std, jnp.exp(log_std))):
             assert np.allclose(got, want, rtol=1e-5, atol=1e-7) == close
     with pytest.raises(FileExistsError):

@@ -158,9 +158,9 @@ def test_one_update_equals_the_plain_reference(setup, weights):
     assert float(metrics["alpha"]) == pytest.approx(np.exp(-0.7), rel=1e-6)
 
 
-def test_each_loss_falls_after_its_own_step(setup):
+def test_the_nlf_and_wm_losses_fall_after_their_own_step(setup):
     # Descending, not climbing: a second look at the same batch after one update gives a
-    # lower critic and NLF loss (WM and actor too, with these small steps).
+    # lower NLF and WM loss. (The critic's target moves with the step, so its loss need not.)
     config, nets, state, batch, update = setup
     hp = RunHyperparams(*map(jnp.float32, (0.5, 0.5, 0.0)), gamma=jnp.float32(0.97), tau=jnp.float32(0.05),
                         **{k: jnp.float32(v) for k, v in LRS.items()})

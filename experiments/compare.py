@@ -59,7 +59,9 @@ def compare(rows_a: list[dict], rows_b: list[dict], return_window: int = 10_000)
 
 
 def _stats(values: np.ndarray) -> dict:
-    return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": int(len(values))}
+    """Mean and sample std (ddof=1, as roa.json and the figures use) over the seeds."""
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return {"mean": float(np.mean(values)), "std": std, "n": int(len(values))}
 
 
 def _cell(stats: dict | None) -> str:
@@ -70,7 +72,7 @@ def markdown(result: dict, labels: tuple[str, str]) -> str:
     a, b = labels
     steps = result["common_steps"]
     lines = [
-        f"Common evaluation steps: {len(steps)}, from {steps[0]:,} to {steps[-1]:,}. Mean +- std over seeds.",
+        f"Common evaluation steps: {len(steps)}, from {steps[0]:,} to {steps[-1]:,}. Mean +- sample std (ddof=1) over seeds.",
         "",
         f"| method | estimator | {a}, all evals | {b}, all evals | {a}, step {result['last_step']:,} "
         f"| {b}, step {result['last_step']:,} |",

@@ -33,3 +33,11 @@ def test_compare_uses_common_steps_and_averages_per_run():
 def test_compare_refuses_grids_without_a_common_evaluation():
     with pytest.raises(ValueError, match="no evaluation step"):
         compare(_rows({"sac": 0.0}, [10]), _rows({"sac": 0.0}, [20]))
+
+
+def test_compare_std_is_the_sample_std_over_seeds_like_roa_json():
+    # two seeds of one method, ROA 10 and 14 at the one common step: sample std 2.83, not 2.0
+    rows = [{"step": 10, "run": run, "method": "sac", "episode_return": 0.0, "roa_wm_sample": value,
+             "roa_wm_mean": value, "roa_true": value} for run, value in enumerate([10.0, 14.0])]
+    cell = compare(rows, rows, return_window=10)["methods"]["sac"]["a"]["roa_wm_sample"]["last"]
+    assert cell == {"mean": pytest.approx(12.0), "std": pytest.approx(2.0 * 2**0.5), "n": 2}

@@ -7,8 +7,10 @@ and metrics.jsonl (written by `sacla-jax evaluate` and `sacla-jax train`).
 4. Lyapunov value surface M over one episode, N WM samples per step (Fig. 4)
 5. WM-estimated against true Lie derivative per test point (new)
 
-Panels show the first seed of each method; titles carry the ROA % mean +- std over seeds.
-Sizes are for a paper column (3.4 in wide), fonts 7 pt.
+Figures 1 and 2 show the first seed of each method; their titles name that seed and carry
+the ROA % mean +- std over all seeds, and a caption under them says so. Figures 4 and 5 say
+on their face when V is flat or the true LV rounding-level there (roa.flatness), so that a
+reader does not take noise for a result. Sizes are for a paper column (3.4 in wide), 7 pt.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 COLUMN_WIDTH = 3.4  # inches
@@ -49,11 +52,35 @@ def _fname(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-." else "_" for c in text)
 
 
-def _title(method: str, stats: dict | None, key: str) -> str:
+def _title(method: str, stats: dict | None, key: str, seed=None) -> str:
+    """"SACLA (beta=0.5), seed 0: ROA 61.50 +- 16.38%": the seed the panel shows, and the
+    mean and std over all the method's seeds (the caption says how many)."""
     stat = (stats or {}).get(method, {}).get(key)
+    label = method_label(method) if seed is None else f"{method_label(method)}, seed {seed}"
     if not stat or stat.get("mean") is None:
-        return method_label(method)
-    return f"{method_label(method)}: ROA {stat['mean']:.2f} $\\pm$ {stat['std']:.2f}%"
+        return label
+    return f"{label}: ROA {stat['mean']:.2f} $\\pm$ {stat['std']:.2f}%"
+
+
+def _seed_count(stats: dict) -> str:
+    """"5 seeds", or "2-5 seeds" when the methods have different numbers."""
+    counts = sorted({len(entry.get("seeds", [])) for entry in stats.values()})
+    if not counts:
+        return "its seeds"
+    low, high = counts[0], counts[-1]
+    return f"{low} seed{'s' * (high > 1)}" if low == high else f"{low}-{high} seeds"
+
+
+def _span(low: float, high: float, fmt: str = ".0f") -> str:
+    """"95" or "86-98": one number when the runs agree to the shown digits."""
+    a, b = format(low, fmt), format(high, fmt)
+    return a if a == b else f"{a}-{b}"
+
+
+def _caption(fig, text: str) -> None:
+    """A note under everything drawn (what the panels show, what the titles average)."""
+    bottom = fig.get_tightbbox(fig.canvas.get_renderer()).y0 / fig.get_figheight()
+    fig.text(0.5, bottom - 0.01, text, ha="center", va="top", fontsize=5.5, wrap=True)
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -80,11 +107,13 @@ def _first_runs(methods: np.ndarray) -> dict[str, int]:
 # Figures from arrays
 
 
-def phase_plot(points, lies: dict, titles: dict, path: Path, estimator: str = "wm_sample") -> Path:
+def phase_plot(points, lies: dict, titles: dict, path: Path, estimator: str = "wm_sample",
+               caption: str | None = None) -> Path:
     """Fig. 2: theta vs theta_dot, blue LV < 0, red LV > 0, intensity by |LV|.
 
     points (n, 4) = [x, theta, x_dot, theta_dot]; lies {method: (n,)}. One colour scale
-    for all panels (|LV| clipped at its 95th percentile), so panels compare.
+    for all panels (|LV| clipped at its 95th percentile), so panels compare; a LV that is
+    not finite is drawn red, as eq. 7 counts it (not decreasing).
     """
     points = np.asarray(points)
     all_abs = np.concatenate([np.abs(np.asarray(v)[np.isfinite(v)]) for v in lies.values()] + [[0.0]])
@@ -119,14 +148,18 @@ def phase_plot(points, lies: dict, titles: dict, path: Path, estimator: str = "w
         for ax in axes[:, 0]:
             ax.set_ylabel(r"$\dot\theta$ (rad/s)")
         cbar = fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.8, pad=0.02)
-        cbar.set_label(f"LV ({estimator})")
+        cbar.set_label(f"LV ({estimator}), clipped at $\\pm${scale:.2g}")
+        if caption:
+            _caption(fig, caption)
         return _save(fig, path)
 
 
-def arrow_plot_3d(points, actions, lies: dict, titles: dict, path: Path, goal=None) -> Path:
+def arrow_plot_3d(points, actions, lies: dict, titles: dict, path: Path, goal=None,
+                  caption: str | None = None) -> Path:
     """Fig. 1: Fetch action arrows at the grid points, blue LV < 0, red LV >= 0.
 
     points (n, 16) (grip_pos = columns 6:9), actions {method: (n, 4)}, lies {method: (n,)}.
+    Axes are the gripper position relative to the goal, in metres.
     """
     points = np.asarray(points)
     goal = points[0, 3:6] if goal is None else np.asarray(goal)
@@ -134,7 +167,7 @@ def arrow_plot_3d(points, actions, lies: dict, titles: dict, path: Path, goal=No
     span = float(np.max(np.abs(pos))) or 1.0
     rows, cols = _grid(len(lies))
     with plt.rc_context(RC):
-        fig = plt.figure(figsize=(COLUMN_WIDTH, 1.7 * rows + 0.2))
+        fig = plt.figure(figsize=(COLUMN_WIDTH, 1.9 * rows + 0.4))
         for i, (method, lie) in enumerate(lies.items()):
             ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
             act = np.asarray(actions[method])[:, :3]
@@ -149,15 +182,28 @@ def arrow_plot_3d(points, actions, lies: dict, titles: dict, path: Path, goal=No
             ax.set_title(titles.get(method, method_label(method)).replace(": ", "\n"), pad=0)
             for setter in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
                 setter(-1.1 * span, 1.1 * span)
-            ax.set_xlabel("x", labelpad=-8)
-            ax.set_ylabel("y", labelpad=-8)
-            ax.set_zlabel("z", labelpad=-8)
+            ax.set_xlabel("x (m)", labelpad=-8)
+            ax.set_ylabel("y (m)", labelpad=-8)
+            ax.set_zlabel("z (m)", labelpad=-9)
             ax.tick_params(pad=-3)
+        # 3-D panels overlap their neighbours' axis labels at column width without the gaps
+        fig.subplots_adjust(wspace=0.25, hspace=0.35)
+        fig.legend(
+            handles=[
+                Line2D([], [], color=BLUE, lw=1.2, label="LV < 0"),
+                Line2D([], [], color=RED, lw=1.2, label=r"LV $\geq$ 0"),
+                Line2D([], [], color="k", marker="*", lw=0, ms=4, label="goal"),
+            ],
+            loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, 1.0),
+        )
+        if caption:
+            _caption(fig, caption)
         return _save(fig, path)
 
 
 def roa_curves(rows: list[dict], key: str, path: Path, ylabel: str | None = None) -> Path | None:
-    """Fig. 3: `key` (e.g. roa_wm_sample) against steps: mean line, +-std band per method."""
+    """Fig. 3: `key` (e.g. roa_wm_sample) against steps: mean line, +-std band per method
+    (the sample std over the seeds evaluated at that step; the legend says so)."""
     by_method: dict[str, dict[int, list[float]]] = {}
     for row in rows:
         if row.get(key) is None or not np.isfinite(row[key]):
@@ -167,6 +213,7 @@ def roa_curves(rows: list[dict], key: str, path: Path, ylabel: str | None = None
         return None
     with plt.rc_context(RC):
         fig, ax = plt.subplots(figsize=(COLUMN_WIDTH, 2.2))
+        seeds = max(len(v) for per_step in by_method.values() for v in per_step.values())
         for method, per_step in by_method.items():
             steps = np.array(sorted(per_step))
             vals = [np.array(per_step[s]) for s in steps]
@@ -181,7 +228,8 @@ def roa_curves(rows: list[dict], key: str, path: Path, ylabel: str | None = None
             ylabel = f"certified sublevel set, % of box ({key.removeprefix('sublevel_')})"
         ax.set_ylabel(ylabel or f"% negative LV ({key.removeprefix('roa_')})")
         ax.grid(alpha=0.3, lw=0.4)
-        ax.legend(frameon=False)
+        band = f"mean, band $\\pm$1 s.d. over {seeds} seeds" if seeds > 1 else "1 seed"
+        ax.legend(frameon=False, title=band, title_fontsize=6)
         return _save(fig, path)
 
 
@@ -200,8 +248,20 @@ def value_surface(surface: dict, title: str, path: Path) -> Path:
     v_true = np.asarray(surface["v_true"])[alive]
     t_true = np.arange(len(alive))[alive]
     z_true = np.asarray(surface.get("log_density_true", np.full(len(alive), np.nan)))[alive]
-    if not np.all(np.isfinite(z_true)):
+    true_label = "true trajectory"
+    if not np.all(np.isfinite(z_true)):  # no density to place it by: drawn along the top
         z_true = np.full_like(v_true, np.nanmax(logp) if logp.size else 0.0)
+        true_label = "true trajectory (side view: at the top, its density not finite)"
+    flat = _flat_note(np.concatenate([v.ravel(), v_true]))
+    v_label, v_short = r"$V(\tilde x_{t+1})$", "V"
+    if flat:  # drawn about its median, scaled: matplotlib's offset text would cover the axis label
+        title = f"{title}\n{flat}"
+        v_ref = float(np.median(v_true)) if v_true.size else 0.0
+        dev = float(np.max(np.abs(np.concatenate([v.ravel(), v_true]) - v_ref))) or 1.0
+        unit = 10.0 ** math.floor(math.log10(dev))
+        v, v_true = (v - v_ref) / unit, (v_true - v_ref) / unit
+        v_short = f"(V - {v_ref:.4g}) / {unit:.0e}"
+        v_label = rf"$(V(\tilde x_{{t+1}})$ - {v_ref:.6g}) / {unit:.0e}"
     with plt.rc_context(RC):
         fig = plt.figure(figsize=(COLUMN_WIDTH, 4.2))
         norm = Normalize(*np.percentile(logp, [2, 100])) if logp.size else None
@@ -212,29 +272,41 @@ def value_surface(surface: dict, title: str, path: Path) -> Path:
         ax.view_init(elev=12, azim=-60)
         ax.set_title("side view", pad=0)
         ax.set_xlabel("t", labelpad=-6)
-        ax.set_ylabel("V", labelpad=-6)
+        ax.set_ylabel(v_short, labelpad=-6)
         ax.set_zlabel("log P", labelpad=-6)
         ax.tick_params(pad=-2)
         ax = fig.add_subplot(2, 1, 2)
         order = np.argsort(logp.ravel())
         sc = ax.scatter(t.ravel()[order], v.ravel()[order], c=logp.ravel()[order], cmap="viridis", norm=norm,
                         s=1.0, linewidths=0, rasterized=True)
-        ax.plot(t_true, v_true, color=RED, lw=0.9, label="true trajectory")
+        ax.plot(t_true, v_true, color=RED, lw=0.9, label=true_label)
         ax.set_title("top view")
         ax.set_xlabel("t (steps)")
-        ax.set_ylabel(r"$V(\tilde x_{t+1})$")
+        ax.set_ylabel(v_label)
         ax.legend(loc="upper right", framealpha=0.8)
         fig.colorbar(sc, ax=ax, pad=0.02).set_label(r"log $P(\tilde x_{t+1} \mid x_t, u_t)$")
-        fig.suptitle(title, y=0.99)
+        fig.suptitle(title, y=1.02 if flat else 0.99)
         fig.subplots_adjust(hspace=0.3)
         return _save(fig, path)
 
 
-def lie_scatter(wm_lies: dict, true_lies: dict, titles: dict, path: Path, estimator: str) -> Path:
+def _flat_note(v) -> str:
+    """"V flat: ..." when V's spread is below roa.FLAT_V_SPREAD of its median, else ""."""
+    from sacla_jax.roa import FLAT_V_SPREAD, flatness
+
+    spread = flatness(v, {})["v_spread"]
+    if np.isfinite(spread) and spread < FLAT_V_SPREAD:
+        return f"V flat: max - min = {spread:.1e} of its median, its LV rounding-level"
+    return ""
+
+
+def lie_scatter(wm_lies: dict, true_lies: dict, titles: dict, path: Path, estimator: str,
+                caption: str | None = None) -> Path:
     """Fig. 5: WM-estimated against true LV per test point (all seeds), y = x line.
 
     Points off the diagonal are where the WM misleads the metric; the quadrants where the
-    signs disagree are shaded, and the title gives the sign agreement.
+    signs disagree are shaded, and the title gives the sign agreement. `caption` says where
+    the true LVs are rounding-level or measured from other states (plot_run builds it).
     """
     rows, cols = _grid(len(wm_lies))
     with plt.rc_context(RC):
@@ -261,11 +333,34 @@ def lie_scatter(wm_lies: dict, true_lies: dict, titles: dict, path: Path, estima
         for ax in axes.flat[len(wm_lies):]:
             ax.axis("off")
         fig.tight_layout()
+        if caption:
+            _caption(fig, caption)
         return _save(fig, path)
 
 
 # --------------------------------------------------------------------------------------
 # A run directory
+
+
+def _true_lie_caption(result: dict) -> str:
+    """Fig. 5's warnings from roa.json's per-run rows (main point set): how many true LVs
+    are rounding-level (tiny_lv_true) and how many points the arm does not reach."""
+    from sacla_jax.roa import REACH_TOL, TINY_LV, TINY_LV_WARN
+
+    def span(key):
+        vals = [row[key] for row in result.get("runs", []) if row.get(key) is not None]
+        return (min(vals), max(vals)) if vals else None
+
+    notes = []
+    tiny = span("tiny_lv_true")
+    if tiny and tiny[1] >= TINY_LV_WARN:
+        notes.append(f"{_span(*tiny)}% of the true LVs per run are rounding-level "
+                     f"(|LV| < {TINY_LV:g} x median V): their signs are noise.")
+    unreached = span("unreached")
+    if unreached and unreached[1] >= 1.0:
+        notes.append(f"{_span(*unreached)}% of the points settle more than "
+                     f"{REACH_TOL * 100:.0f} cm from where the grid asks: there the true LV is of another state.")
+    return " ".join(notes)
 
 
 def read_metrics(path: Path) -> list[dict]:
@@ -293,17 +388,25 @@ def plot_run(
             (e for e in ("wm_sample", "wm_mean", "true") if f"lie_{e}" in data), None
         )
         if est is not None:
-            titles = {m: _title(m, stats, f"roa_{est}") for m in first}
+            seeds = data["run_seed"] if "run_seed" in data else None
+            titles = {m: _title(m, stats, f"roa_{est}", None if seeds is None else int(seeds[r]))
+                      for m, r in first.items()}
+            main_n = result["point_sets"].get("main", {}).get("n", len(data["points"]))
+            caption = (f"Each panel: the first seed of its method. Titles: ROA % ({est}) on the "
+                       f"{main_n:,} test points, mean $\\pm$ s.d. over {_seed_count(stats)}.")
             if env == "pendulum":
                 lies = {m: data[f"lie_{est}"][r] for m, r in first.items()}
-                written.append(phase_plot(data["points"], lies, titles, out / "fig2_pendulum_phase.png", est))
+                written.append(phase_plot(data["points"], lies, titles, out / "fig2_pendulum_phase.png", est,
+                                          caption))
             elif env == "fetch_reach":
                 sfx = "_arrows" if f"lie_{est}_arrows" in data else ""
                 lies = {m: data[f"lie_{est}{sfx}"][r] for m, r in first.items()}
                 acts = {m: data[f"action{sfx}"][r] for m, r in first.items()}
                 goal = result["point_sets"].get("main", {}).get("goal")
                 path = out / "fig1_fetch_arrows.png"
-                written.append(arrow_plot_3d(data[f"points{sfx}"], acts, lies, titles, path, goal))
+                caption = (f"Arrows: the action (x, y, z) at {len(data[f'points{sfx}']):,} points around the "
+                           f"goal, coloured by the sign of LV ({est}). " + caption)
+                written.append(arrow_plot_3d(data[f"points{sfx}"], acts, lies, titles, path, goal, caption))
         if "surface_v_samples" in data:
             for i, method in enumerate(data["surface_method"]):
                 surf = {k.removeprefix("surface_"): v[i] for k, v in data.items()
@@ -321,7 +424,7 @@ def plot_run(
                 tr_l = {m: data["lie_true"][runs_of[m]] for m in methods}
                 titles = {m: method_label(m) for m in methods}
                 path = out / f"fig5_lie_{wm_est}_vs_true.png"
-                written.append(lie_scatter(wm_l, tr_l, titles, path, wm_est))
+                written.append(lie_scatter(wm_l, tr_l, titles, path, wm_est, _true_lie_caption(result)))
 
     rows = read_metrics(run_dir / "metrics.jsonl")
     keys = sorted({k for r in rows for k in r if k.startswith(("roa_", "sublevel_"))})

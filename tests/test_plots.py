@@ -116,6 +116,27 @@ def test_titles_carry_roa_mean_and_std():
     title = plots._title("sacla:0.5", stats, "roa_wm_sample")
     assert "85.60" in title and "1.00" in title and "SACLA" in title and "0.5" in title
     assert plots._title("sac", stats, "roa_wm_sample") == "SAC"
+    # a panel shows one seed: its title names it, the caption counts the seeds averaged
+    assert plots._title("sacla:0.5", stats, "roa_wm_sample", seed=3).startswith("SACLA ($\\beta$=0.5), seed 3: ")
+    assert plots._seed_count({"sac": {"seeds": [0, 1, 2]}, "polyc:0.5": {"seeds": [0, 1, 2]}}) == "3 seeds"
+    assert plots._seed_count({"sac": {"seeds": [0]}, "polyc:0.5": {"seeds": [0, 1]}}) == "1-2 seeds"
+
+
+def test_flat_v_is_stamped_and_a_varied_one_is_not():
+    # Fetch's learned V: 1.5047e-3 +- 3e-8 over an episode (fetch_reach_cpu.md's Fig. 4)
+    flat = 1.5047e-3 + 3e-8 * np.random.default_rng(0).uniform(size=200)
+    assert "V flat" in plots._flat_note(flat) and "2.0e-05" in plots._flat_note(flat)
+    assert plots._flat_note(np.linspace(0.1, 2.0, 200)) == ""
+
+
+def test_fig5_caption_warns_of_rounding_level_and_unreached_points():
+    def result(tiny, unreached):
+        return {"runs": [{"tiny_lv_true": t, "unreached": u} for t, u in zip(tiny, unreached, strict=True)]}
+
+    text = plots._true_lie_caption(result([86.0, 98.4], [95.2, 95.2]))
+    assert "86-98% of the true LVs" in text and "95% of the points settle" in text
+    assert plots._true_lie_caption(result([3.0, 10.0], [0.0, 0.0])) == ""  # the pendulum: nothing to say
+    assert plots._true_lie_caption({"runs": [{"run": 0}]}) == ""  # older roa.json rows
 
 
 def test_roa_curves_need_data(tmp_path):

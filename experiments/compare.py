@@ -72,7 +72,8 @@ def markdown(result: dict, labels: tuple[str, str]) -> str:
     a, b = labels
     steps = result["common_steps"]
     lines = [
-        f"Common evaluation steps: {len(steps)}, from {steps[0]:,} to {steps[-1]:,}. Mean +- sample std (ddof=1) over seeds.",
+        f"Common evaluation steps: {len(steps)}, from {steps[0]:,} to {steps[-1]:,}. "
+        "Mean +- sample std (ddof=1) over seeds.",
         "",
         f"| method | estimator | {a}, all evals | {b}, all evals | {a}, step {result['last_step']:,} "
         f"| {b}, step {result['last_step']:,} |",

@@ -36,6 +36,17 @@ PAPER = {  # ROA %, mean +- std over seeds (paper Figs. 1-2, SPEC section 5)
 ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true")
 
 
+FIGURES = {
+    "pendulum": "fig2 phase plot, fig3 ROA curves, fig4 value surface, fig5 WM against true LV",
+    "fetch_reach": "fig1 action arrows, fig3 ROA curves, fig4 value surface, fig5 WM against true LV",
+}
+STD_NOTE = (
+    "+- is the sample std (ddof=1) over our training seeds. The paper describes its +- as the std of "
+    "the ROA % over intervals of 10k steps (its second metric) and its Fig. 3 bars as over 15 test "
+    "seeds; SPEC section 5 reads them as over seeds. The two spreads need not measure the same thing."
+)
+
+
 def grid_config(env: str, steps: int | None):
     from sacla_jax.config import preset
 
@@ -149,16 +160,34 @@ def _unreached_notes(roa: dict) -> list[str]:
 
 
 def _ordering(env: str, roa: dict) -> list[str]:
-    """Our ordering of the methods by WM-sample ROA against the paper's, said plainly."""
-    ours = {m: roa["methods"][m]["roa_wm_sample"]["mean"] for m in PAPER[env] if m in roa["methods"]}
-    order_ours = sorted(ours, key=ours.get, reverse=True)
+    """Our ordering of the methods by WM-sample ROA against the paper's, said plainly, with
+    the neighbours whose gap is within two standard errors of a difference of two means."""
+    stats = {m: roa["methods"][m]["roa_wm_sample"] for m in PAPER[env]
+             if (roa["methods"].get(m, {}).get("roa_wm_sample") or {}).get("mean") is not None}
     order_paper = sorted(PAPER[env], key=lambda m: PAPER[env][m][0], reverse=True)
-    return [
-        "",
-        f"Ordering by WM-sample ROA, ours: {' > '.join(order_ours)}; paper: {' > '.join(order_paper)}. "
-        + ("The paper's ordering reproduces." if order_ours == order_paper
-           else "The paper's ordering does NOT reproduce here."),
-    ]
+    missing = [m for m in PAPER[env] if m not in stats]
+    if missing:
+        return ["", f"Ordering: not compared, no WM-sample ROA for {', '.join(missing)}."]
+    order_ours = sorted(stats, key=lambda m: stats[m]["mean"], reverse=True)
+    seeds = {m: len(roa["methods"][m].get("seeds", [])) for m in stats}
+    close = []
+    for a, b in zip(order_ours, order_ours[1:], strict=False):
+        gap = stats[a]["mean"] - stats[b]["mean"]
+        se = float("nan")
+        if min(seeds[a], seeds[b]) > 1:
+            se = (stats[a]["std"] ** 2 / seeds[a] + stats[b]["std"] ** 2 / seeds[b]) ** 0.5
+        if not gap >= 2 * se:  # NaN (one seed) counts as unresolved
+            close.append(f"{a} - {b} = {gap:.1f} points (standard error {se:.1f})")
+    if order_ours == order_paper:
+        verdict = "The paper's ordering reproduces in the means"
+        verdict += (", but within seed noise: " + "; ".join(close) + ".") if close \
+            else ", each gap beyond two standard errors."
+    else:
+        verdict = "The paper's ordering does NOT reproduce here."
+        if close:
+            verdict += " Nor is ours resolved by these seeds: " + "; ".join(close) + "."
+    ours, paper = " > ".join(order_ours), " > ".join(order_paper)
+    return ["", f"Ordering by WM-sample ROA, ours: {ours}; paper: {paper}. {verdict}"]
 
 
 def _sublevel_note(env: str, roa: dict, config: dict) -> list[str]:
@@ -193,16 +222,18 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         f"- hardware: {hardware}; {_timing(run_dir, roa, config, summary)}",
         f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
         "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
-        "share of the box inside the largest {V < c} whose points all decrease (true dynamics)",
+        "share of the test points inside the largest {V < c} whose points all decrease (true dynamics"
+        + ("; V and LV at the settled starts)" if env == "fetch_reach" else ")"),
         f"- paper length: {'yes' if full_length else 'NO, shortened'}",
         "",
         *_tables(env, roa),
+        "",
+        STD_NOTE,
         *_unreached_notes(roa),
         *_rounding_level_note(roa),
         *_ordering(env, roa),
         "",
-        f"Figures: `{results.stem}_figures/` beside this file (phase plot, ROA curves, value "
-        "surface, WM vs true LV).",
+        f"Figures: `{results.stem}_figures/` beside this file ({FIGURES[env]}).",
         "",
         *_sublevel_note(env, roa, config),
     ]

@@ -1,0 +1,33 @@
+"""experiments.paper's ordering verdict: by the means, and whether seed noise resolves it."""
+
+from experiments.paper import PAPER, _ordering
+
+PAPER_ORDER = sorted(PAPER["pendulum"], key=lambda m: PAPER["pendulum"][m][0], reverse=True)
+
+
+def _roa(means, std, seeds=5):
+    return {"methods": {m: {"seeds": list(range(seeds)), "roa_wm_sample": {"mean": mean, "std": std}}
+                        for m, mean in zip(PAPER_ORDER, means, strict=True)}}
+
+
+def test_ordering_in_the_means_within_seed_noise_says_so():
+    # the committed pendulum grid: 61.5, 54.3, 50.0, 46.6 with stds 10-18 over 5 seeds
+    (line,) = [s for s in _ordering("pendulum", _roa([61.5, 54.3, 50.0, 46.6], 15.0)) if s]
+    assert "reproduces in the means, but within seed noise" in line
+    assert "sacla:0.5 - sacla:1 = 7.2 points (standard error 9.5)" in line
+
+
+def test_ordering_resolved_by_the_seeds_says_each_gap_is_beyond_two_standard_errors():
+    (line,) = [s for s in _ordering("pendulum", _roa([85.0, 75.0, 65.0, 55.0], 1.0)) if s]
+    assert "reproduces in the means, each gap beyond two standard errors" in line
+
+
+def test_other_ordering_or_one_seed_or_a_missing_method():
+    (line,) = [s for s in _ordering("pendulum", _roa([40.0, 50.0, 60.0, 70.0], 1.0)) if s]
+    assert "does NOT reproduce" in line and "Nor is" not in line
+    (line,) = [s for s in _ordering("pendulum", _roa([85.0, 75.0, 65.0, 55.0], 0.0, seeds=1)) if s]
+    assert "within seed noise" in line and "standard error nan" in line  # one seed resolves nothing
+    roa = _roa([85.0, 75.0, 65.0, 55.0], 1.0)
+    roa["methods"][PAPER_ORDER[-1]]["roa_wm_sample"]["mean"] = None
+    (line,) = [s for s in _ordering("pendulum", roa) if s]
+    assert line.startswith("Ordering: not compared") and PAPER_ORDER[-1] in line

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import jax
@@ -77,7 +78,7 @@ def restore_state(directory: Path, like, step: int | None = None, num_runs: int 
     with _manager(directory) as mngr:
         step = mngr.latest_step() if step is None else step
         if step is None or step not in mngr.all_steps():
-            raise CheckpointError(f"no checkpoint {'' if step is None else step} in {directory}")
+            raise CheckpointError(f"no checkpoint{'' if step is None else f' {step}'} in {directory}")
         target = _flat(like)
         # Restored onto one local device whatever the saving topology was (a run trained
         # on 2 CPU devices or 8 GPUs reloads on 1); the caller re-shards for its own mesh.
@@ -151,10 +152,14 @@ def _check_metadata(meta: dict, expected: dict, where: Path) -> None:
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write text through a temporary file and a rename: never a half-written file."""
+    """Write text through a temporary file and a rename: never a half-written file. The
+    file is synced before the rename, so a power loss leaves the old file or the new one."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    with tmp.open("w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
     tmp.replace(path)
 
 
@@ -169,4 +174,6 @@ def write_npz_atomic(path: Path, arrays: dict) -> None:
     path = Path(path)
     tmp = path.with_name(path.name.removesuffix(".npz") + ".tmp.npz")  # savez appends .npz otherwise
     np.savez_compressed(tmp, **arrays)
+    with tmp.open("rb") as fh:
+        os.fsync(fh.fileno())
     tmp.replace(path)

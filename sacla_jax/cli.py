@@ -17,6 +17,13 @@ EXAMPLES = """examples:
 """
 
 
+# train's defaults, and the flags --resume cannot take (the run's config.json decides them)
+TRAIN_DEFAULTS = {"env": "pendulum", "methods": "sacla:0.5", "seeds": 1, "seed_offset": 0, "steps": None,
+                  "out": None, "overwrite": False, "set": [], "sweep": []}
+RESUME_FIXES = {"--env": "env", "--methods": "methods", "--seeds": "seeds", "--seed-offset": "seed_offset",
+                "--steps": "steps", "--out": "out", "--overwrite": "overwrite", "--set": "set", "--sweep": "sweep"}
+
+
 def _train_parser(sub) -> None:
     p = sub.add_parser(
         "train",
@@ -24,14 +31,14 @@ def _train_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=EXAMPLES,
     )
-    p.add_argument("--env", default="pendulum", help="pendulum or fetch_reach (default pendulum)")
+    p.add_argument("--env", default=TRAIN_DEFAULTS["env"], help="pendulum or fetch_reach (default pendulum)")
     p.add_argument(
         "--methods",
-        default="sacla:0.5",
+        default=TRAIN_DEFAULTS["methods"],
         help="comma list of sac, sacla:BETA, polyc:BETA (default sacla:0.5)",
     )
-    p.add_argument("--seeds", type=int, default=1, help="seeds per method (default 1)")
-    p.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--seeds", type=int, default=TRAIN_DEFAULTS["seeds"], help="seeds per method (default 1)")
+    p.add_argument("--seed-offset", type=int, default=TRAIN_DEFAULTS["seed_offset"], help="first seed (default 0)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (env preset if omitted)")
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/ENV-METHODS)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN", help="continue RUN exactly")
@@ -81,6 +88,11 @@ def cmd_train(args) -> int:
     from sacla_jax.run import train
 
     if args.resume is not None:
+        # the run continues with its own config.json: a flag given beside --resume would be ignored
+        given = [flag for flag, dest in RESUME_FIXES.items() if getattr(args, dest) != TRAIN_DEFAULTS[dest]]
+        if given:
+            raise ConfigError(f"{given[0]}: cannot be given with --resume, which continues {args.resume} with "
+                              "its own config.json; train a new --out to change it")
         train(None, args.resume, resume=True, progress=not args.no_progress, tensorboard=args.tensorboard)
         return 0
     overrides = {}

@@ -294,6 +294,9 @@ def _check_sweep(sweep) -> None:
         if field in seen or not values:
             raise ConfigError(f"sweep: {field!r} given twice or with no values")
         seen.add(field)
+        repeated = sorted({v for v in values if list(values).count(v) > 1})
+        if repeated:  # the same runs twice, under the same label
+            raise ConfigError(f"sweep: {field} lists {', '.join(str(v) for v in repeated)} more than once")
         for v in values:
             if field in ("gamma",):
                 _in_range(f"sweep {field}", v, 0.0, 1.0, include_high=False)

@@ -56,7 +56,9 @@ def load_run_params(run_dir: Path, step: int | None = None):
     export_dir = run_dir / "export"
     if (run_dir / "checkpoints").is_dir() or not (export_dir / "export.json").is_file():
         config, trainer, state, step = load_run_state(run_dir, step)
-        return config, trainer, state.runs.learner.params, step
+        # the state is padded to the mesh (trainer.num_padded); results hold the real runs only
+        params = jax.tree_util.tree_map(lambda x: x[: config.num_runs], state.runs.learner.params)
+        return config, trainer, params, step
     config = _run_config(run_dir)
     exported, _, tree, exported_step = read_export(export_dir)
     if exported != config:
@@ -90,8 +92,10 @@ def read_export(path: Path) -> tuple[Config, list[dict], dict, int]:
 
 def export_run(run_dir: Path, out: Path | None = None, step: int | None = None) -> Path:
     """Write actor, NLF and WM parameters of every run, with the config, to `out`."""
-    config, _, state, step = load_run_state(run_dir, step)
     out = Path(out) if out is not None else Path(run_dir) / "export"
+    if out.exists():  # before restoring the state (the replay buffers: about 1 GB for Fetch)
+        raise FileExistsError(f"{out} exists; remove it or choose another --out")
+    config, _, state, step = load_run_state(run_dir, step)
     params = state.runs.learner.params
     # the mesh's padding runs are not runs: export exactly config.num_runs of them
     tree = jax.tree_util.tree_map(

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import secrets
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -55,26 +56,49 @@ class Part:
                 "roa_points.npz": self.points is not None}
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"RUN: {path}: unreadable ({err})") from None
+
+
+def _read_metrics(path: Path) -> list[dict]:
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line:
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise ConfigError(f"RUN: {path}: line {number} is not a metrics row (cut short? resume the "
+                              "part to repair it, or evaluate it again)") from None
+    return rows
+
+
 def read_part(path: Path) -> Part:
     path = Path(path)
     for name in ("config.json", "runs.json"):
         if not (path / name).is_file():
             raise ConfigError(f"RUN: {path} has no {name}, so it is not a run directory")
-    raw = json.loads((path / "config.json").read_text())
+    raw = _read_json(path / "config.json")
     try:
         config = Config.from_dict(raw)
     except ConfigError as err:
         raise ConfigError(f"config.json: {path}: {err}") from None
-    part = Part(path, raw, config, json.loads((path / "runs.json").read_text()))
+    part = Part(path, raw, config, _read_json(path / "runs.json"))
     if (path / "metrics.jsonl").is_file():
-        part.metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines() if line]
+        part.metrics = _read_metrics(path / "metrics.jsonl")
     if (path / "roa.json").is_file():
-        part.roa = json.loads((path / "roa.json").read_text())
+        part.roa = _read_json(path / "roa.json")
     if (path / "roa_points.npz").is_file():
-        with np.load(path / "roa_points.npz") as data:
-            part.points = {name: data[name] for name in data.files}
+        try:
+            with np.load(path / "roa_points.npz") as data:
+                part.points = {name: data[name] for name in data.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ConfigError(f"RUN: {path / 'roa_points.npz'}: unreadable ({err})") from None
     if (path / "summary.json").is_file():
-        part.summary = json.loads((path / "summary.json").read_text())
+        part.summary = _read_json(path / "summary.json")
     return part
 
 

@@ -33,8 +33,17 @@ class RunDirError(RuntimeError):
     """The run directory cannot be used as asked (exists, finished, or not a run)."""
 
 
+def read_json(path: Path, what: str = "run directory"):
+    """A JSON file of a run directory, or a RunDirError naming it (cut short, not JSON)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise RunDirError(f"{path}: unreadable {what} file: {err}") from None
+
+
 def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: bool) -> Config:
-    """Create or reopen `out`; return the config to train with."""
+    """Check that `out` can be trained into as asked; return the config to train with.
+    Changes nothing: create_run_dir does, once the trainer is known to start."""
     out = Path(out)
     config_path = out / "config.json"
     if resume:
@@ -44,9 +53,10 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
 
         if merged_note(out):  # no checkpoints: resuming would silently train from step 0
             raise RunDirError(f"--resume {out}: {merged_note(out)}")
-        saved = Config.from_dict(json.loads(config_path.read_text()))
-        if (out / "summary.json").is_file() and latest_step(out / "checkpoints") == saved.total_steps:
-            raise RunDirError(f"--resume {out}: the run already finished ({saved.total_steps} steps)")
+        saved = Config.from_dict(read_json(config_path))
+        if (out / "summary.json").is_file():  # finished, with its checkpoints or without them (export only)
+            steps = read_json(out / "summary.json").get("steps", saved.total_steps)
+            raise RunDirError(f"--resume {out}: the run already finished ({steps} steps)")
         return saved
     if out.exists() and any(out.iterdir()):
         if not config_path.is_file():  # --overwrite replaces run directories, nothing else
@@ -57,18 +67,43 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
                 f"{out} holds an {state} run; use --resume {out} to continue it, "
                 "--overwrite to replace it, or another --out"
             )
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(config_path, config.to_dict())
-    write_json_atomic(out / "runs.json", config.runs())
     return config
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop rows written after the checkpoint we resume from, so the file stays exact."""
+def create_run_dir(out: Path, config: Config) -> None:
+    """A new run directory (replacing the run prepare_run_dir allowed to be overwritten)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not (out / "config.json").is_file():  # prepare_run_dir refused this; never delete it
+            raise RunDirError(f"{out} is not empty and holds no run (no config.json); choose another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", config.to_dict())
+    write_json_atomic(out / "runs.json", config.runs())
+
+
+def _truncate_metrics(path: Path, step: int, log=print) -> None:
+    """Drop rows written after the checkpoint we resume from, so the file stays exact.
+
+    A last line without its newline is a row cut short by a kill (or a full disk) while it
+    was written: it is dropped, with a note. Any other line that is not a row is an error
+    naming the file and line: the history is not ours to guess at."""
     if not path.is_file():
         return
-    kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+    text = path.read_text()
+    lines = text.split("\n")
+    if lines[-1]:
+        log(f"{path}: dropping its last line, cut short ({len(lines[-1])} characters without a newline)")
+    kept = []
+    for number, line in enumerate(lines[:-1], 1):
+        if not line:
+            continue
+        try:
+            row_step = json.loads(line)["step"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise RunDirError(f"{path}: line {number} is not a metrics row: {line[:80]!r}") from None
+        if row_step <= step:
+            kept.append(line)
     write_text_atomic(path, "".join(line + "\n" for line in kept))  # a kill here keeps the old file
 
 
@@ -214,12 +249,12 @@ def _initial_state(config: Config, trainer, out: Path, resume: bool, log):
         restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs)
         # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
         state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
-        _truncate_metrics(out / "metrics.jsonl", step)
+        _truncate_metrics(out / "metrics.jsonl", step, log)
         log(f"resumed {out} at step {step}")
     elif resume:
         # Stopped before its first checkpoint: start over, and drop the rows of that attempt
         # so metrics.jsonl does not hold two of each step.
-        _truncate_metrics(out / "metrics.jsonl", 0)
+        _truncate_metrics(out / "metrics.jsonl", 0, log)
         log(f"{out} has no checkpoint yet: training it from step 0")
     return state, step
 
@@ -259,15 +294,18 @@ def train(
         raise ConfigError("config: give a configuration, or resume an existing run")
     out = Path(out)
     config = prepare_run_dir(out, config, resume, overwrite)
-    try:  # read now: a corrupt timing log must stop the run before, not after, training
-        read_segments(out)
-    except SegmentsError as err:
-        raise RunDirError(str(err)) from None
+    if resume:
+        try:  # read now: a corrupt timing log must stop the run before, not after, training
+            read_segments(out)
+        except SegmentsError as err:
+            raise RunDirError(str(err)) from None
     enable_compile_cache()
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
 
     trainer = make_train(config)
-    log(check_memory(config, trainer))
+    log(check_memory(config, trainer))  # refuses before anything is written or replaced
+    if not resume:
+        create_run_dir(out, config)
     state, step = _initial_state(config, trainer, out, resume, log)
     runs = config.runs()
     log(
@@ -321,8 +359,9 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
             if evaluate is not None and (step % config.eval_every < n or step == config.total_steps):
                 for row, roa in zip(rows, evaluate(state, step), strict=True):
                     row.update(roa)
-            for info, row in zip(runs, rows, strict=True):
-                metrics_file.write(json.dumps({"step": step, **info, **row}) + "\n")
+            # the chunk's rows in one write: a kill leaves at most one row cut short
+            metrics_file.write("".join(json.dumps({"step": step, **info, **row}) + "\n"
+                                       for info, row in zip(runs, rows, strict=True)))
             metrics_file.flush()
             board.write(step, rows)
             bar.update(step, rows, len(runs))

@@ -365,6 +365,24 @@ def test_refuses_metrics_of_an_unknown_run_or_of_another_length(tmp_path):
         merge_dirs(tmp_path / "out", [a, b])
 
 
+def test_a_cut_short_or_corrupt_result_file_is_named(tmp_path):
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=True)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=True)
+    good = (b / "metrics.jsonl").read_text()
+    (b / "metrics.jsonl").write_text(good + '{"step": 400, "run": 0, "crit')  # killed inside a write
+    lines = len(good.splitlines())
+    with pytest.raises(ConfigError, match=f"b/metrics.jsonl: line {lines + 1} is not a metrics row"):
+        merge_dirs(tmp_path / "out", [a, b])
+    (b / "metrics.jsonl").write_text(good)
+    for name, text in (("roa.json", '{"env": "pend'), ("runs.json", "[{"), ("roa_points.npz", "PK\x03")):
+        saved = (b / name).read_bytes()
+        (b / name).write_text(text)
+        with pytest.raises(ConfigError, match=f"b/{name}: unreadable"):
+            merge_dirs(tmp_path / "out", [a, b])
+        (b / name).write_bytes(saved)
+    assert not (tmp_path / "out").exists()
+
+
 def test_refuses_bad_paths(tmp_path):
     a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
     b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False)

@@ -141,7 +141,7 @@ def test_finished_run_is_not_overwritten(tiny_run):
 
 
 def test_an_existing_run_needs_resume_or_overwrite_and_other_folders_are_never_replaced(tiny_run, tmp_path):
-    from sacla_jax.run import RunDirError, prepare_run_dir
+    from sacla_jax.run import RunDirError, create_run_dir, prepare_run_dir
 
     config = preset("pendulum", **TINY)
     unfinished = tmp_path / "unfinished"
@@ -150,6 +150,8 @@ def test_an_existing_run_needs_resume_or_overwrite_and_other_folders_are_never_r
     with pytest.raises(RunDirError, match="holds an existing run; use --resume"):
         prepare_run_dir(unfinished, config, resume=False, overwrite=False)
     assert prepare_run_dir(unfinished, config, resume=False, overwrite=True) == config
+    assert (unfinished / "metrics.jsonl").is_file()  # checking changes nothing
+    create_run_dir(unfinished, config)
     assert sorted(p.name for p in unfinished.iterdir()) == ["config.json", "runs.json"]  # replaced
     precious = tmp_path / "precious"
     precious.mkdir()
@@ -158,6 +160,53 @@ def test_an_existing_run_needs_resume_or_overwrite_and_other_folders_are_never_r
         with pytest.raises(RunDirError, match="not empty and holds no run"):
             prepare_run_dir(precious, config, resume=False, overwrite=overwrite)
     assert (precious / "data.csv").read_text() == "1,2,3"
+    with pytest.raises(RunDirError, match="not empty and holds no run"):
+        create_run_dir(precious, config)
+    assert (precious / "data.csv").read_text() == "1,2,3"
+
+
+def test_overwrite_keeps_the_old_run_when_the_new_one_is_refused(tiny_run, tmp_path):
+    # the replacement cannot start (its buffers would need ~TBs): the finished run must survive
+    from sacla_jax.config import ConfigError
+
+    finished = tmp_path / "finished"
+    shutil.copytree(tiny_run, finished)
+    before = sorted(p.name for p in finished.iterdir())
+    huge = preset("pendulum", **{**TINY, "buffer_size": 10**11, "total_steps": 10**11})
+    with pytest.raises(ConfigError, match="memory: "):
+        train(huge, finished, overwrite=True, **quiet)
+    assert sorted(p.name for p in finished.iterdir()) == before
+    assert (finished / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
+def test_resume_refuses_a_finished_run_without_checkpoints(tiny_run, tmp_path):
+    # as brought back from a GPU machine (export/ only), or with its checkpoints pruned:
+    # resuming must not retrain it from step 0 over its metrics
+    from sacla_jax.run import RunDirError
+
+    finished = tmp_path / "finished"
+    shutil.copytree(tiny_run, finished, ignore=shutil.ignore_patterns("checkpoints"))
+    with pytest.raises(RunDirError, match="already finished \\(300 steps\\)"):
+        train(None, finished, resume=True, **quiet)
+    assert (finished / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+    (finished / "summary.json").write_text('{"steps": 3')  # cut short: named, not a traceback
+    with pytest.raises(RunDirError, match="summary.json: unreadable"):
+        train(None, finished, resume=True, **quiet)
+
+
+def test_resume_drops_a_metrics_row_cut_short_and_names_a_corrupt_one(tiny_run, tmp_path):
+    from sacla_jax.run import RunDirError, _truncate_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    whole = (tiny_run / "metrics.jsonl").read_text()
+    path.write_text(whole + '{"step": 450, "run": 0, "critic_lo')  # killed inside a write
+    notes = []
+    _truncate_metrics(path, 300, notes.append)
+    assert path.read_text() == whole and len(notes) == 1 and "cut short" in notes[0]
+    lines = whole.splitlines()
+    path.write_text("\n".join(lines[:2] + ["garbage"] + lines[2:]) + "\n")
+    with pytest.raises(RunDirError, match="metrics.jsonl: line 3 is not a metrics row"):
+        _truncate_metrics(path, 300, notes.append)
 
 
 def test_export_and_load_round_trip(tiny_run, tmp_path):
@@ -252,7 +301,7 @@ def test_tensorboard_event_files_per_run(tmp_path):
 def test_three_runs_on_two_devices_pad_to_four_and_report_three(tiny_run, tmp_path):
     # 3 runs over the 2 host devices of a 2-core machine are padded with a copy of run 2;
     # run 2 diverges (critic_lr 1e38), and its copy must not be reported anywhere.
-    from sacla_jax.export import export_run, load_run_state, read_export
+    from sacla_jax.export import export_run, load_run_params, load_run_state, read_export
 
     if len(jax.devices()) < 2:
         pytest.skip("needs 2 host devices (sacla_jax exposes one per core)")
@@ -283,9 +332,11 @@ def test_three_runs_on_two_devices_pad_to_four_and_report_three(tiny_run, tmp_pa
     _, _, tiny, _ = load_run_state(tiny_run)
     for a, b in zip(*(jax.tree_util.tree_leaves(s.runs.learner.params) for s in (at_300, tiny)), strict=True):
         np.testing.assert_allclose(a[0], b[0], atol=1e-5, rtol=1e-5)
-    # the export holds the 3 runs
+    # the export and what evaluate reads (roa_points.npz's per-run rows) hold the 3 runs
     _, runs, tree, _ = read_export(export_run(out, tmp_path / "export"))
     assert len(runs) == 3 and {x.shape[0] for x in jax.tree_util.tree_leaves(tree)} == {3}
+    _, _, params, _ = load_run_params(out)
+    assert {x.shape[0] for x in jax.tree_util.tree_leaves(params)} == {3}
 
 
 def test_a_half_written_checkpoint_is_passed_over_on_resume(tiny_run, tmp_path):

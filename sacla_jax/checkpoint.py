@@ -167,6 +167,27 @@ def write_json_atomic(path: Path, data) -> None:
     write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (roa.json names its roa_points.npz by it)."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def points_mismatch(run_dir: Path, roa: dict) -> str | None:
+    """Why roa.json and roa_points.npz of `run_dir` are not one evaluation's, or None.
+
+    evaluate writes the npz, then roa.json naming the npz by its digest: a process killed
+    between the two renames leaves a new npz beside an old roa.json, and this says so.
+    roa.json files written before the digest existed are taken as they are."""
+    want = roa.get("points_sha256")
+    npz = Path(run_dir) / "roa_points.npz"
+    if want is None or not npz.is_file() or file_sha256(npz) == want:
+        return None
+    return (f"{npz} is not the one {Path(run_dir) / 'roa.json'} was written with (an evaluation "
+            f"stopped between the two files?); run `sacla-jax evaluate {run_dir}` again")
+
+
 def write_npz_atomic(path: Path, arrays: dict) -> None:
     """np.savez_compressed through a temporary file and a rename."""
     import numpy as np

@@ -313,7 +313,7 @@ def evaluate_run(
     import jax
 
     from sacla_jax import roa
-    from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic
+    from sacla_jax.checkpoint import file_sha256, write_json_atomic, write_npz_atomic
     from sacla_jax.export import load_run_params
     from sacla_jax.run import enable_compile_cache
 
@@ -351,6 +351,7 @@ def evaluate_run(
     arrays["run_seed"] = np.array([r["seed"] for r in runs])
     result = _roa_json(run_dir, config.env, step, estimators, num_samples, seed, point_sets, rows)
     write_npz_atomic(run_dir / "roa_points.npz", arrays)
+    result["points_sha256"] = file_sha256(run_dir / "roa_points.npz")  # the pair is one evaluation
     write_json_atomic(run_dir / "roa.json", result)
     return result
 

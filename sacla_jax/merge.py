@@ -27,14 +27,20 @@ from pathlib import Path
 
 import numpy as np
 
-from sacla_jax.checkpoint import write_json_atomic, write_npz_atomic, write_text_atomic
+from sacla_jax.checkpoint import (
+    file_sha256,
+    points_mismatch,
+    write_json_atomic,
+    write_npz_atomic,
+    write_text_atomic,
+)
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.evaluate_cli import npz_kind, summarize, summary_keys
 
 MERGED_FROM = "merged_from.json"
 OPTIONAL = ("metrics.jsonl", "roa.json", "roa_points.npz")
 # roa.json fields that belong to the merged directory, not to an evaluation setting
-ROA_OWN = ("run_dir", "runs", "methods")
+ROA_OWN = ("run_dir", "runs", "methods", "points_sha256")
 
 
 @dataclasses.dataclass
@@ -91,6 +97,8 @@ def read_part(path: Path) -> Part:
         part.metrics = _read_metrics(path / "metrics.jsonl")
     if (path / "roa.json").is_file():
         part.roa = _read_json(path / "roa.json")
+        if why := points_mismatch(path, part.roa):
+            raise ConfigError(f"RUN: {why}")
     if (path / "roa_points.npz").is_file():
         try:
             with np.load(path / "roa_points.npz") as data:
@@ -372,7 +380,11 @@ def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
     tmp = out.with_name(f"{out.name}.tmp-{secrets.token_hex(4)}")
     tmp.mkdir()
     try:
-        for name, content in files.items():
+        # the npz first: the merged roa.json names it by its digest, as evaluate's does
+        for name in sorted(files, key=lambda n: not n.endswith(".npz")):
+            content = files[name]
+            if name == "roa.json" and "roa_points.npz" in files:
+                content = {**content, "points_sha256": file_sha256(tmp / "roa_points.npz")}
             if name.endswith(".npz"):
                 write_npz_atomic(tmp / name, content)
             elif name.endswith(".jsonl"):

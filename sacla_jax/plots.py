@@ -28,6 +28,8 @@ from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
+from sacla_jax.checkpoint import points_mismatch  # noqa: E402
+
 COLUMN_WIDTH = 3.4  # inches
 DPI = 200
 BLUE, RED = "#1f4fbf", "#c8261e"
@@ -378,6 +380,10 @@ def plot_run(
     log = log or (lambda *a: None)
     written: list[Path] = []
     result = json.loads((run_dir / "roa.json").read_text()) if (run_dir / "roa.json").is_file() else None
+    if result is not None and (why := points_mismatch(run_dir, result)):
+        from sacla_jax.config import ConfigError
+
+        raise ConfigError(f"RUN: {why}")  # titles from one evaluation over points of another: refuse
     data = dict(np.load(run_dir / "roa_points.npz")) if (run_dir / "roa_points.npz").is_file() else None
     stats = result["methods"] if result else {}
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sacla_jax.checkpoint import write_json_atomic
+from sacla_jax.checkpoint import file_sha256, write_json_atomic
 from sacla_jax.config import Config, ConfigError, preset
 from sacla_jax.evaluate_cli import STD_NOTE, summarize
 from sacla_jax.merge import merge_dirs
@@ -108,6 +108,7 @@ def split_run(src: Path, dst: Path, methods) -> Path:
         roa = json.loads((src / "roa.json").read_text())
         rows = [{**roa["runs"][o], "run": n} for n, o in enumerate(index)]
         labels = dict.fromkeys(r["method"] for r in runs)
+        roa.pop("points_sha256", None)  # names src's npz; set again below for dst's
         write_json_atomic(dst / "roa.json", {**roa, "run_dir": str(dst), "runs": rows,
                                              "methods": {m: roa["methods"][m] for m in labels}})
     if (src / "roa_points.npz").is_file():
@@ -125,6 +126,9 @@ def split_run(src: Path, dst: Path, methods) -> Path:
             else:
                 arrays[name] = arr[index]
         np.savez_compressed(dst / "roa_points.npz", **arrays)
+        if (dst / "roa.json").is_file():
+            roa = json.loads((dst / "roa.json").read_text())
+            write_json_atomic(dst / "roa.json", {**roa, "points_sha256": file_sha256(dst / "roa_points.npz")})
     if (src / "summary.json").is_file():
         summary = json.loads((src / "summary.json").read_text())
         pick = lambda rows: [{**r, "run": new_of[r["run"]]} for r in rows if r["run"] in new_of]
@@ -140,13 +144,16 @@ def read_npz(path):
 
 
 def assert_same_dirs(merged: Path, original: Path):
-    """Every merged file equals the one-program directory's (roa.json's run_dir aside)."""
+    """Every merged file equals the one-program directory's (roa.json's run_dir aside, and
+    its digest of roa_points.npz, whose zip entries carry their write times)."""
     for name in ("config.json", "runs.json"):
         assert json.loads((merged / name).read_text()) == json.loads((original / name).read_text()), name
     assert (merged / "metrics.jsonl").read_bytes() == (original / "metrics.jsonl").read_bytes()
     roa_m, roa_o = (json.loads((d / "roa.json").read_text()) for d in (merged, original))
     assert roa_m.pop("run_dir") == str(merged)
     roa_o.pop("run_dir")
+    assert roa_m.pop("points_sha256") == file_sha256(merged / "roa_points.npz")
+    roa_o.pop("points_sha256", None)
     assert roa_m == roa_o
     npz_m, npz_o = read_npz(merged / "roa_points.npz"), read_npz(original / "roa_points.npz")
     assert sorted(npz_m) == sorted(npz_o)
@@ -215,8 +222,8 @@ def test_roa_json_rows_reindexed_and_methods_resummarized(tmp_path):
     assert "reach_error_max" not in roa["methods"]["sac"] and roa["methods"]["sac"]["seeds"] == [0, 1, 2]
     assert roa["run_dir"] == str(out)
     first = json.loads((a / "roa.json").read_text())
-    assert {k: v for k, v in roa.items() if k not in ("run_dir", "runs", "methods")} == {
-        k: v for k, v in first.items() if k not in ("run_dir", "runs", "methods")}
+    own = ("run_dir", "runs", "methods", "points_sha256")  # the merged directory's own
+    assert {k: v for k, v in roa.items() if k not in own} == {k: v for k, v in first.items() if k not in own}
 
 
 def test_summary_only_when_every_part_finished_and_provenance(tmp_path, capsys):
@@ -381,6 +388,27 @@ def test_a_cut_short_or_corrupt_result_file_is_named(tmp_path):
             merge_dirs(tmp_path / "out", [a, b])
         (b / name).write_bytes(saved)
     assert not (tmp_path / "out").exists()
+
+
+def test_roa_json_and_its_npz_must_be_one_evaluation(tmp_path, capsys):
+    # evaluate names the npz in roa.json by its digest; a kill between the two renames
+    # leaves a new npz beside an old roa.json: merge and plot refuse the pair
+    from sacla_jax.cli import main
+
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=True)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=True)
+    for part in (a, b):
+        roa = json.loads((part / "roa.json").read_text())
+        write_json_atomic(part / "roa.json", {**roa, "points_sha256": file_sha256(part / "roa_points.npz")})
+    merge_dirs(tmp_path / "out", [a, b])  # the pairs agree: fine, and the merged pair agrees too
+    merged = json.loads((tmp_path / "out" / "roa.json").read_text())
+    assert merged["points_sha256"] == file_sha256(tmp_path / "out" / "roa_points.npz")
+    data = read_npz(b / "roa_points.npz")
+    np.savez_compressed(b / "roa_points.npz", **{**data, "v": data["v"] + 1.0})  # "the next evaluation"
+    with pytest.raises(ConfigError, match="b/roa_points.npz is not the one .*b/roa.json was written with"):
+        merge_dirs(tmp_path / "out2", [a, b])
+    assert main(["plot", str(b)]) == 2
+    assert "is not the one" in capsys.readouterr().err and not (b / "figures").exists()
 
 
 def test_refuses_bad_paths(tmp_path):

@@ -373,6 +373,11 @@ def test_cli_rejects_a_folder_that_is_not_a_run(tmp_path, capsys):
 def test_cli_plot_on_the_evaluated_run(evaluated, tmp_path, capsys):
     from sacla_jax.cli import main
 
+    from sacla_jax.checkpoint import file_sha256
+
+    # evaluate named its npz in roa.json, so plot knows the pair is one evaluation's
+    roa = json.loads((evaluated / "roa.json").read_text())
+    assert roa["points_sha256"] == file_sha256(evaluated / "roa_points.npz")
     assert main(["plot", str(evaluated), "--out", str(tmp_path / "figs")]) == 0
     names = sorted(p.name for p in (tmp_path / "figs").iterdir())
     assert "fig2_pendulum_phase.png" in names

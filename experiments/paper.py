@@ -310,6 +310,12 @@ def main(argv=None) -> int:
         run_dir = args.out or Path("runs") / f"paper-{args.env}"
         config = grid_config(args.env, args.steps)
         resume = (run_dir / "config.json").is_file() and not (run_dir / "summary.json").is_file()
+        if (run_dir / "config.json").is_file():  # continue or report it only if it is this grid
+            saved = json.loads((run_dir / "config.json").read_text())
+            differ = [k for k, v in config.to_dict().items() if json.dumps(saved.get(k)) != json.dumps(v)]
+            if differ:
+                parser.error(f"{run_dir} holds another grid ({differ[0]}: {saved.get(differ[0])!r}, this one "
+                             f"{config.to_dict()[differ[0]]!r}); choose another --out")
         if not (run_dir / "summary.json").is_file():
             train(None if resume else config, run_dir, resume=resume)
         for step in (["evaluate", str(run_dir)], ["plot", str(run_dir)]):

@@ -31,3 +31,22 @@ def test_other_ordering_or_one_seed_or_a_missing_method():
     roa["methods"][PAPER_ORDER[-1]]["roa_wm_sample"]["mean"] = None
     (line,) = [s for s in _ordering("pendulum", roa) if s]
     assert line.startswith("Ordering: not compared") and PAPER_ORDER[-1] in line
+
+
+def test_make_paper_refuses_to_continue_another_grid(tmp_path, capsys):
+    # `make paper STEPS=2000` over a run directory of a 1000-step grid would silently resume
+    # (or report) that one under this grid's name
+    import json
+
+    import pytest
+
+    from experiments.paper import grid_config, main
+
+    out = tmp_path / "paper-pendulum"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(grid_config("pendulum", 1000).to_dict()))
+    with pytest.raises(SystemExit) as stop:
+        main(["--env", "pendulum", "--steps", "2000", "--out", str(out)])
+    assert stop.value.code == 2
+    assert "holds another grid (total_steps: 1000, this one 2000)" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["config.json"]

@@ -371,9 +371,8 @@ def test_cli_rejects_a_folder_that_is_not_a_run(tmp_path, capsys):
 
 
 def test_cli_plot_on_the_evaluated_run(evaluated, tmp_path, capsys):
-    from sacla_jax.cli import main
-
     from sacla_jax.checkpoint import file_sha256
+    from sacla_jax.cli import main
 
     # evaluate named its npz in roa.json, so plot knows the pair is one evaluation's
     roa = json.loads((evaluated / "roa.json").read_text())

@@ -101,7 +101,7 @@ def export_run(run_dir: Path, out: Path | None = None, step: int | None = None) 
     tree = jax.tree_util.tree_map(
         lambda x: x[: config.num_runs], {"actor": params.actor, "nlf": params.nlf, "wm": params.wm}
     )
-    if out.exists():
+    if out.exists():  # again: another export may have finished during the restore
         raise FileExistsError(f"{out} exists; remove it or choose another --out")
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():

@@ -227,7 +227,8 @@ def merge_roa(parts: list[Part], maps: list[list[int]], out: Path) -> dict:
             _check_row(part, row, "roa.json runs")
             rows.append({**row, "run": index[row["run"]]})
     rows.sort(key=lambda r: r["run"])
-    return {**first, "run_dir": str(out), "runs": rows, "methods": summarize(rows, summary_keys(rows))}
+    settings = {k: v for k, v in first.items() if k != "points_sha256"}  # set for the merged npz on writing
+    return {**settings, "run_dir": str(out), "runs": rows, "methods": summarize(rows, summary_keys(rows))}
 
 
 def _check_points_alike(parts: list[Part]) -> None:

@@ -163,6 +163,37 @@ def write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def read_json(path: Path, error: type[Exception] = CheckpointError, prefix: str = ""):
+    """A run directory's JSON file, or `error` naming it (missing, cut short, not JSON).
+    `prefix` names the argument the file came from, e.g. "RUN: "."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise error(f"{prefix}{path}: unreadable ({err})") from None
+
+
+def read_metrics(path: Path, error: type[Exception] = CheckpointError, prefix: str = "") -> list[dict]:
+    """The rows of a metrics.jsonl ([] where there is none), or `error` naming the line
+    that is not JSON (a row cut short by a kill: `train --resume` drops it)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(f"{prefix}{path}: unreadable ({err})") from None
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise error(f"{prefix}{path}: line {number} is not a metrics row (cut short? resume the "
+                        "run to repair it, or evaluate it again)") from None
+    return rows
+
+
 def write_json_atomic(path: Path, data) -> None:
     write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 

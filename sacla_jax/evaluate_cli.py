@@ -418,6 +418,3 @@ def cmd_plot(args) -> int:
         print(path)
     return 0
 
-
-def load_json(path: Path):
-    return json.loads(Path(path).read_text())

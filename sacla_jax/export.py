@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from sacla_jax.checkpoint import CheckpointError, restore_state, write_json_atomic
+from sacla_jax.checkpoint import CheckpointError, read_json, restore_state, write_json_atomic
 from sacla_jax.config import Config
 from sacla_jax.learner import make_networks
 from sacla_jax.networks import deterministic_action
@@ -27,7 +27,7 @@ def _run_config(run_dir: Path) -> Config:
 
     if merged_note(run_dir):  # before building the trainer: say why there is no checkpoint
         raise CheckpointError(merged_note(run_dir))
-    return Config.from_dict(json.loads(config_path.read_text()))
+    return Config.from_dict(read_json(config_path))
 
 
 def load_run_state(run_dir: Path, step: int | None = None):

@@ -30,6 +30,8 @@ import numpy as np
 from sacla_jax.checkpoint import (
     file_sha256,
     points_mismatch,
+    read_json,
+    read_metrics,
     write_json_atomic,
     write_npz_atomic,
     write_text_atomic,
@@ -63,23 +65,7 @@ class Part:
 
 
 def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ConfigError(f"RUN: {path}: unreadable ({err})") from None
-
-
-def _read_metrics(path: Path) -> list[dict]:
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
-        if not line:
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            raise ConfigError(f"RUN: {path}: line {number} is not a metrics row (cut short? resume the "
-                              "part to repair it, or evaluate it again)") from None
-    return rows
+    return read_json(path, ConfigError, "RUN: ")
 
 
 def read_part(path: Path) -> Part:
@@ -94,7 +80,7 @@ def read_part(path: Path) -> Part:
         raise ConfigError(f"config.json: {path}: {err}") from None
     part = Part(path, raw, config, _read_json(path / "runs.json"))
     if (path / "metrics.jsonl").is_file():
-        part.metrics = _read_metrics(path / "metrics.jsonl")
+        part.metrics = read_metrics(path / "metrics.jsonl", ConfigError, "RUN: ")
     if (path / "roa.json").is_file():
         part.roa = _read_json(path / "roa.json")
         if why := points_mismatch(path, part.roa):

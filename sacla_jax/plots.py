@@ -15,7 +15,6 @@ reader does not take noise for a result. Sizes are for a paper column (3.4 in wi
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -28,7 +27,8 @@ from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
-from sacla_jax.checkpoint import points_mismatch  # noqa: E402
+from sacla_jax.checkpoint import points_mismatch, read_json  # noqa: E402
+from sacla_jax.checkpoint import read_metrics as _read_metrics  # noqa: E402
 
 COLUMN_WIDTH = 3.4  # inches
 DPI = 200
@@ -366,9 +366,9 @@ def _true_lie_caption(result: dict) -> str:
 
 
 def read_metrics(path: Path) -> list[dict]:
-    if not Path(path).is_file():
-        return []
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    from sacla_jax.config import ConfigError
+
+    return _read_metrics(path, ConfigError, "RUN: ")
 
 
 def plot_run(
@@ -379,10 +379,10 @@ def plot_run(
     out = Path(out_dir) if out_dir is not None else run_dir / "figures"
     log = log or (lambda *a: None)
     written: list[Path] = []
-    result = json.loads((run_dir / "roa.json").read_text()) if (run_dir / "roa.json").is_file() else None
-    if result is not None and (why := points_mismatch(run_dir, result)):
-        from sacla_jax.config import ConfigError
+    from sacla_jax.config import ConfigError
 
+    result = read_json(run_dir / "roa.json", ConfigError, "RUN: ") if (run_dir / "roa.json").is_file() else None
+    if result is not None and (why := points_mismatch(run_dir, result)):
         raise ConfigError(f"RUN: {why}")  # titles from one evaluation over points of another: refuse
     data = dict(np.load(run_dir / "roa_points.npz")) if (run_dir / "roa_points.npz").is_file() else None
     stats = result["methods"] if result else {}

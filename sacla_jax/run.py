@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from sacla_jax.checkpoint import latest_step, restore_state, save_state, write_json_atomic, write_text_atomic
+from sacla_jax.checkpoint import latest_step, read_json, restore_state, save_state, write_json_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.segments import SegmentsError, append_segment, describe, read_segments, segment_record
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
@@ -31,14 +31,6 @@ from sacla_jax.trainer import make_train, run_keys, summarize_chunk
 
 class RunDirError(RuntimeError):
     """The run directory cannot be used as asked (exists, finished, or not a run)."""
-
-
-def read_json(path: Path, what: str = "run directory"):
-    """A JSON file of a run directory, or a RunDirError naming it (cut short, not JSON)."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise RunDirError(f"{path}: unreadable {what} file: {err}") from None
 
 
 def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: bool) -> Config:
@@ -53,9 +45,9 @@ def prepare_run_dir(out: Path, config: Config | None, resume: bool, overwrite: b
 
         if merged_note(out):  # no checkpoints: resuming would silently train from step 0
             raise RunDirError(f"--resume {out}: {merged_note(out)}")
-        saved = Config.from_dict(read_json(config_path))
+        saved = Config.from_dict(read_json(config_path, RunDirError))
         if (out / "summary.json").is_file():  # finished, with its checkpoints or without them (export only)
-            steps = read_json(out / "summary.json").get("steps", saved.total_steps)
+            steps = read_json(out / "summary.json", RunDirError).get("steps", saved.total_steps)
             raise RunDirError(f"--resume {out}: the run already finished ({steps} steps)")
         return saved
     if out.exists() and any(out.iterdir()):

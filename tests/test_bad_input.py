@@ -134,3 +134,30 @@ def test_padded_runs_reload_on_another_mesh(tmp_path):
     restore_state(tmp_path / "new", TrainState(real, jnp.asarray(0)))
     with pytest.raises(CheckpointError, match="shape"):
         restore_state(tmp_path / "old", TrainState(real, jnp.asarray(0)))
+
+
+CORRUPT_FILES = [
+    # (command, file that is corrupt, what the error must say); each fails before any compile
+    ("export", "config.json", "config.json: unreadable"),
+    ("evaluate", "config.json", "config.json: unreadable"),
+    ("plot", "roa.json", "RUN: .*roa.json: unreadable"),
+    ("plot", "metrics.jsonl", "RUN: .*metrics.jsonl: line 2 is not a metrics row"),
+]
+
+
+@pytest.mark.parametrize("command, name, message", CORRUPT_FILES, ids=[f"{c}-{n}" for c, n, _ in CORRUPT_FILES])
+def test_corrupt_run_file_is_named(command, name, message, capsys, tmp_path):
+    import re
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(Config().to_json())
+    (run / "runs.json").write_text("[]")
+    (run / "metrics.jsonl").write_text('{"step": 1000}\n')
+    corrupt = {"metrics.jsonl": '{"step": 1000}\n{"step": 20', "roa.json": '{"methods": {'}
+    (run / name).write_text(corrupt.get(name, '{"env": "pendulum", '))  # cut short mid-write
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert main([command, str(run)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before, "nothing may change"

@@ -4,8 +4,9 @@
 
 Reads both run directories' metrics.jsonl and uses the in-training evaluations only, so
 grids of different lengths are compared on the steps both reached. Per method it gives the
-mean +- std over seeds of each ROA estimator, averaged over those evaluations and at the
-last common one, and the mean episode return over the last 10k common steps. The spread
+mean +- std over seeds of each ROA estimator (and of the goal box, where Fetch has it),
+averaged over those evaluations and at the last common one, and the mean episode return
+over the last 10k common steps. An estimator neither grid evaluated is left out. The spread
 between seeds of one grid is the yardstick: a difference between the grids well inside it
 is not a measured effect of the setting.
 """
@@ -22,6 +23,12 @@ import numpy as np
 from sacla_jax.plots import read_metrics
 
 ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true")
+# Fetch's evaluations also carry the +-0.15 m goal box, as roa_<estimator>_goalbox
+KEYS = ESTIMATORS + tuple(f"{key}_goalbox" for key in ESTIMATORS)
+
+
+def _label(key: str) -> str:
+    return key[4:].replace("_goalbox", ", goal box")
 
 
 def _by_method(rows: list[dict], key: str, steps: set[int]) -> dict[str, dict[int, list[float]]]:
@@ -47,7 +54,7 @@ def compare(rows_a: list[dict], rows_b: list[dict], return_window: int = 10_000)
     window = {s for s in log_steps if last - return_window < s <= last}
     result: dict = {"common_steps": sorted(steps), "last_step": last, "methods": {}}
     for label, rows in (("a", rows_a), ("b", rows_b)):
-        for key in ESTIMATORS:
+        for key in KEYS:
             for method, runs in _by_method(rows, key, steps).items():
                 per_run = np.array(list(runs.values()))  # runs x steps
                 cell = result["methods"].setdefault(method, {}).setdefault(label, {})
@@ -80,10 +87,12 @@ def markdown(result: dict, labels: tuple[str, str]) -> str:
         "| --- | --- | ---: | ---: | ---: | ---: |",
     ]
     for method, cells in sorted(result["methods"].items()):
-        for key in ESTIMATORS:
+        for key in KEYS:
             ca, cb = cells.get("a", {}).get(key), cells.get("b", {}).get(key)
+            if ca is None and cb is None:  # not evaluated in either grid (Fetch trains without true)
+                continue
             lines.append(
-                f"| {method} | {key[4:]} | {_cell(ca and ca['all_evals'])} | {_cell(cb and cb['all_evals'])} "
+                f"| {method} | {_label(key)} | {_cell(ca and ca['all_evals'])} | {_cell(cb and cb['all_evals'])} "
                 f"| {_cell(ca and ca['last'])} | {_cell(cb and cb['last'])} |"
             )
     lines += ["", f"| method | return, {a} | return, {b} |", "| --- | ---: | ---: |"]

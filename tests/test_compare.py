@@ -41,3 +41,14 @@ def test_compare_std_is_the_sample_std_over_seeds_like_roa_json():
              "roa_wm_mean": value, "roa_true": value} for run, value in enumerate([10.0, 14.0])]
     cell = compare(rows, rows, return_window=10)["methods"]["sac"]["a"]["roa_wm_sample"]["last"]
     assert cell == {"mean": pytest.approx(12.0), "std": pytest.approx(2.0 * 2**0.5), "n": 2}
+
+
+def test_compare_adds_the_goal_box_and_leaves_out_estimators_neither_grid_has():
+    # Fetch-like rows: WM estimators on both boxes, no true estimator
+    rows = [{"step": 10, "run": run, "method": "sac", "episode_return": 0.0, "roa_wm_sample": 40.0 + run,
+             "roa_wm_mean": 41.0, "roa_wm_sample_goalbox": 90.0 + 2 * run} for run in range(2)]
+    result = compare(rows, rows, return_window=10)
+    assert result["methods"]["sac"]["b"]["roa_wm_sample_goalbox"]["last"]["mean"] == pytest.approx(91.0)
+    text = markdown(result, ("abs", "quadratic"))
+    assert "| sac | wm_sample, goal box | 91.0 +- 1.4 | 91.0 +- 1.4 |" in text
+    assert "| sac | true |" not in text and "wm_mean, goal box" not in text

@@ -6,7 +6,9 @@ Reads both run directories' metrics.jsonl and uses the in-training evaluations o
 grids of different lengths are compared on the steps both reached. Per method it gives the
 mean +- std over seeds of each ROA estimator (and of the goal box, where Fetch has it),
 averaged over those evaluations and at the last common one, and the mean episode return
-over the last 10k common steps. An estimator neither grid evaluated is left out. The spread
+over the last 10k common steps. An estimator neither grid evaluated is left out. Where both
+grids were evaluated (`sacla-jax evaluate`), it adds their roa.json side by side: every
+estimator, the sublevel share, rounding-level LVs and V's spread, on each box. The spread
 between seeds of one grid is the yardstick: a difference between the grids well inside it
 is not a measured effect of the setting.
 """
@@ -20,11 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
+from sacla_jax.checkpoint import read_json
+from sacla_jax.config import ConfigError
 from sacla_jax.plots import read_metrics
 
 ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true")
 # Fetch's evaluations also carry the +-0.15 m goal box, as roa_<estimator>_goalbox
 KEYS = ESTIMATORS + tuple(f"{key}_goalbox" for key in ESTIMATORS)
+
+
+# From each run's final evaluation (roa.json's "runs"): the ROA % by estimator, the sublevel
+# share, the % of points whose true LV is rounding-level, and V's spread over the points
+FINAL_KEYS = ("roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true", "tiny_lv_true", "v_spread")
 
 
 def _label(key: str) -> str:
@@ -65,14 +74,49 @@ def compare(rows_a: list[dict], rows_b: list[dict], return_window: int = 10_000)
     return result
 
 
+def compare_final(roa_a: dict, roa_b: dict) -> dict:
+    """Per method, mean +- std over seeds of each FINAL_KEYS value (and its goal-box twin)
+    of the two grids' roa.json files, read per run so that any of a run's keys can be had."""
+    result: dict = {"steps": [roa_a["step"], roa_b["step"]], "methods": {}}
+    for label, roa in (("a", roa_a), ("b", roa_b)):
+        by_method: dict[str, list[dict]] = {}
+        for run in roa["runs"]:
+            by_method.setdefault(run["method"], []).append(run)
+        for method, runs in by_method.items():
+            cell = result["methods"].setdefault(method, {}).setdefault(label, {})
+            for key in FINAL_KEYS + tuple(f"{k}_goalbox" for k in FINAL_KEYS):
+                values = [run[key] for run in runs if run.get(key) is not None]
+                if values:
+                    cell[key] = _stats(np.array(values, dtype=float))
+    return result
+
+
+def markdown_final(result: dict, labels: tuple[str, str]) -> str:
+    a, b = labels
+    step_a, step_b = result["steps"]
+    lines = [f"Final evaluation (`roa.json`): {a} at step {step_a:,}, {b} at step {step_b:,}. "
+             "Mean +- sample std over seeds.", "",
+             f"| method | quantity | {a} | {b} |", "| --- | --- | ---: | ---: |"]
+    for method, cells in sorted(result["methods"].items()):
+        for box in ("", "_goalbox"):
+            for key in FINAL_KEYS:
+                ca, cb = cells.get("a", {}).get(key + box), cells.get("b", {}).get(key + box)
+                if ca is None and cb is None:
+                    continue
+                fmt = ".2g" if key == "v_spread" else ".1f"  # (max V - min V) / median V
+                name = key.removeprefix("roa_") + (", goal box" if box else "")
+                lines.append(f"| {method} | {name} | {_cell(ca, fmt)} | {_cell(cb, fmt)} |")
+    return "\n".join(lines) + "\n"
+
+
 def _stats(values: np.ndarray) -> dict:
     """Mean and sample std (ddof=1, as roa.json and the figures use) over the seeds."""
     std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
     return {"mean": float(np.mean(values)), "std": std, "n": int(len(values))}
 
 
-def _cell(stats: dict | None) -> str:
-    return "-" if stats is None else f"{stats['mean']:.1f} +- {stats['std']:.1f}"
+def _cell(stats: dict | None, fmt: str = ".1f") -> str:
+    return "-" if stats is None else f"{stats['mean']:{fmt}} +- {stats['std']:{fmt}}"
 
 
 def markdown(result: dict, labels: tuple[str, str]) -> str:
@@ -118,9 +162,13 @@ def main(argv=None) -> int:
             parser.error(f"{run}: no metrics.jsonl")
     try:
         result = compare(read_metrics(args.run_a / "metrics.jsonl"), read_metrics(args.run_b / "metrics.jsonl"))
-    except ValueError as err:
+        text = markdown(result, labels)
+        if all((run / "roa.json").is_file() for run in (args.run_a, args.run_b)):  # both evaluated
+            roas = [read_json(run / "roa.json", ConfigError, "RUN: ") for run in (args.run_a, args.run_b)]
+            result["final"] = compare_final(*roas)
+            text += "\n" + markdown_final(result["final"], labels)
+    except ValueError as err:  # ConfigError included: a file that is not JSON
         parser.error(str(err))
-    text = markdown(result, labels)
     print(text)
     if args.out:
         args.out.write_text(text)

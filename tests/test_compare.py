@@ -52,3 +52,40 @@ def test_compare_adds_the_goal_box_and_leaves_out_estimators_neither_grid_has():
     text = markdown(result, ("abs", "quadratic"))
     assert "| sac | wm_sample, goal box | 91.0 +- 1.4 | 91.0 +- 1.4 |" in text
     assert "| sac | true |" not in text and "wm_mean, goal box" not in text
+
+
+def _roa(step, values):
+    """A roa.json with one run per (method, roa_true, v_spread) triple."""
+    runs = [{"run": i, "method": m, "seed": i, "roa_true": t, "roa_true_goalbox": t / 2, "v_spread": v}
+            for i, (m, t, v) in enumerate(values)]
+    return {"step": step, "runs": runs}
+
+
+def test_compare_final_reads_each_runs_evaluation():
+    from experiments.compare import compare_final, markdown_final
+
+    a = _roa(60_000, [("sac", 40.0, 1e-4), ("sac", 44.0, 3e-4)])
+    b = _roa(60_000, [("sac", 90.0, 0.5), ("sac", 96.0, 0.7)])
+    result = compare_final(a, b)
+    assert result["methods"]["sac"]["b"]["roa_true"]["mean"] == pytest.approx(93.0)
+    assert result["methods"]["sac"]["a"]["roa_true_goalbox"]["mean"] == pytest.approx(21.0)
+    assert "roa_wm_sample" not in result["methods"]["sac"]["a"]  # not in these files: no row
+    text = markdown_final(result, ("abs", "quadratic"))
+    assert "| sac | true | 42.0 +- 2.8 | 93.0 +- 4.2 |" in text
+    assert "| sac | true, goal box | 21.0 +- 1.4 | 46.5 +- 2.1 |" in text
+    assert "| sac | v_spread | 0.0002 +- 0.00014 | 0.6 +- 0.14 |" in text
+    assert "wm_sample" not in text
+
+
+def test_compare_cli_names_a_corrupt_roa_json(tmp_path, capsys):
+    from experiments.compare import main
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.jsonl").write_text(
+            '{"step": 10, "run": 0, "method": "sac", "episode_return": 0.0, "roa_wm_sample": 5.0}\n')
+        (tmp_path / name / "roa.json").write_text('{"step": 10, "runs": []}')
+    (tmp_path / "b" / "roa.json").write_text('{"step": 1')  # cut short
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "a"), str(tmp_path / "b")])
+    assert "b/roa.json: unreadable" in capsys.readouterr().err

@@ -9,6 +9,8 @@ stored without the padding that the device mesh added, and padded again on resto
 the mesh in use: 5 runs trained on 2 devices (padded to 6) reload on 1 device or 4.
 Orbax writes each step to a temporary folder and renames it
 when complete, so a killed process never leaves a half-written checkpoint behind.
+The small files of a run directory go through here too: atomic writes, the JSON and
+metrics.jsonl readers that name a corrupt file, and the digest roa.json keeps of its npz.
 """
 
 from __future__ import annotations

@@ -223,7 +223,8 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         f"- test points: {json.dumps(roa['point_sets'])}; K = {roa['num_samples']} WM samples",
         "- estimators: WM samples (the paper's), WM mean, the true MJX step; sublevel_true = "
         "share of the test points inside the largest {V < c} whose points all decrease (true dynamics"
-        + ("; V and LV at the settled starts)" if env == "fetch_reach" else ")"),
+        + ("; V and LV at the settled starts" if env == "fetch_reach" else "")
+        + (f"; points within {roa['eq_radius']:g} of the equilibrium left out)" if "eq_radius" in roa else ")"),
         f"- paper length: {'yes' if full_length else 'NO, shortened'}",
         "",
         *_tables(env, roa),

@@ -57,6 +57,11 @@ def register(sub) -> None:
     p.add_argument(
         "--samples", type=int, default=None, metavar="K", help="WM draws per point (default lie_samples)"
     )
+    p.add_argument(
+        "--eq-radius", type=float, default=None, metavar="R",
+        help="sublevel estimate: leave out the points whose state lies within R of the equilibrium "
+        "(default 1e-6, the equilibrium alone; Fetch's goal point settles about 0.3 mm from it)",
+    )
     p.add_argument("--seed", type=int, default=0, help="key for the WM draws and the episode (default 0)")
     p.add_argument("--surface-samples", type=int, default=100, help="WM draws per step for Fig. 4")
     p.add_argument("--surface-steps", type=int, default=None, help="episode steps for Fig. 4 (default 100)")
@@ -106,6 +111,8 @@ def validate_args(args) -> tuple[str, ...]:
             f"--estimators: {args.estimators!r}; give a comma list of {', '.join(ESTIMATORS)}"
         ) from None
     _positive_int("--samples", args.samples)
+    if args.eq_radius is not None and not (math.isfinite(args.eq_radius) and args.eq_radius >= 0):
+        raise ConfigError(f"--eq-radius: must be a finite distance >= 0, got {args.eq_radius}")
     _positive_int("--surface-samples", args.surface_samples)
     _positive_int("--surface-steps", args.surface_steps)
     if args.checkpoint is not None:
@@ -243,7 +250,7 @@ def _surface_arrays(env, nets, params, runs, key, surface_samples: int, surface_
 
 
 def _evaluate_point_sets(config, env, nets, params, num_params, rows, seeds, key, all_sets, figure_only,
-                         estimators, num_samples, points_per_axis, log):
+                         estimators, num_samples, points_per_axis, eq_radius, log):
     """Evaluate every point set: per-point arrays for roa_points.npz, and (except for the
     figure-only sets) each set's description and its per-run numbers, recorded into rows."""
     import jax
@@ -253,7 +260,8 @@ def _evaluate_point_sets(config, env, nets, params, num_params, rows, seeds, key
     arrays: dict[str, np.ndarray] = {}
     point_sets = {}
     for i, (suffix, (half, pts)) in enumerate(all_sets.items()):
-        fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples)
+        fn = roa.make_batched_evaluator(env, nets, pts, estimators=estimators, num_samples=num_samples,
+                                        eq_tol=eq_radius)
         keys = roa.run_eval_keys(jax.random.fold_in(key, i), seeds, num_params)
         res = jax.device_get(fn(params, keys))
         sfx = f"_{suffix}" if suffix else ""
@@ -273,7 +281,7 @@ def _evaluate_point_sets(config, env, nets, params, num_params, rows, seeds, key
     return arrays, point_sets
 
 
-def _roa_json(run_dir, env_name, step, estimators, num_samples, seed, point_sets, rows) -> dict:
+def _roa_json(run_dir, env_name, step, estimators, num_samples, seed, eq_radius, point_sets, rows) -> dict:
     """roa.json: the evaluation's settings, every run's numbers and the per-method summary."""
     return {
         "run_dir": str(run_dir),
@@ -282,6 +290,7 @@ def _roa_json(run_dir, env_name, step, estimators, num_samples, seed, point_sets
         "estimators": list(estimators),
         "num_samples": int(num_samples),
         "seed": int(seed),
+        "eq_radius": float(eq_radius),  # sublevel_*: points within it of the equilibrium left out
         # how the WM draws were keyed; `merge` refuses parts evaluated another way (the
         # draws of older roa.json files depended on a run's index in its program)
         "wm_draws": WM_DRAWS,
@@ -304,6 +313,7 @@ def evaluate_run(
     checkpoint=None,
     num_samples=None,
     seed: int = 0,
+    eq_radius: float | None = None,
     surface_samples: int = 100,
     surface_steps: int | None = None,
     surface: bool = True,
@@ -328,6 +338,7 @@ def evaluate_run(
     seeds = [row["seed"] for row in runs]
     num_params = jax.tree_util.tree_leaves(params)[0].shape[0]
     num_samples = config.lie_samples if num_samples is None else num_samples
+    eq_radius = roa.EQ_TOL if eq_radius is None else eq_radius
     key = jax.random.PRNGKey(seed)
     sets = roa.default_point_sets(config.env, env, box, points_per_axis)
     figure_sets = {}
@@ -340,7 +351,7 @@ def evaluate_run(
     rows = [dict(r) for r in runs]
     arrays, point_sets = _evaluate_point_sets(
         config, env, nets, params, num_params, rows, seeds, key, {**sets, **figure_sets}, set(figure_sets),
-        estimators, num_samples, points_per_axis, log,
+        estimators, num_samples, points_per_axis, eq_radius, log,
     )
 
     if surface:
@@ -349,7 +360,7 @@ def evaluate_run(
 
     arrays["run_method"] = np.array([r["method"] for r in runs])
     arrays["run_seed"] = np.array([r["seed"] for r in runs])
-    result = _roa_json(run_dir, config.env, step, estimators, num_samples, seed, point_sets, rows)
+    result = _roa_json(run_dir, config.env, step, estimators, num_samples, seed, eq_radius, point_sets, rows)
     write_npz_atomic(run_dir / "roa_points.npz", arrays)
     result["points_sha256"] = file_sha256(run_dir / "roa_points.npz")  # the pair is one evaluation
     write_json_atomic(run_dir / "roa.json", result)
@@ -389,6 +400,7 @@ def cmd_evaluate(args) -> int:
         checkpoint=args.checkpoint,
         num_samples=args.samples,
         seed=args.seed,
+        eq_radius=args.eq_radius,
         surface_samples=args.surface_samples,
         surface_steps=args.surface_steps,
         surface=not args.no_surface,

@@ -217,6 +217,7 @@ def test_cli_evaluate_writes_roa_json(evaluated, capsys):
     assert result["env"] == "pendulum" and result["step"] == 300
     assert result["wm_draws"] == "key folded with the run's seed (roa.run_eval_keys)"
     assert result["point_sets"]["main"] == {"box": 2.0, "points_per_axis": 71, "n": 5041}
+    assert result["eq_radius"] == roa.EQ_TOL
     keys = ["roa_wm_sample", "roa_wm_mean", "roa_true", "sublevel_true"]
     assert [r["method"] for r in result["runs"]] == ["sac", "sac", "sacla:0.5", "sacla:0.5"]
     for row in result["runs"]:
@@ -353,6 +354,8 @@ def test_evaluate_a_run_brought_back_as_an_export(evaluated, tmp_path, capsys):
         (["--estimators", ","], "--estimators"),
         (["--checkpoint", "999"], "--checkpoint"),
         (["--samples", "0"], "--samples"),
+        (["--eq-radius", "-1"], "--eq-radius"),
+        (["--eq-radius", "nan"], "--eq-radius"),
     ],
 )
 def test_cli_rejects_nonsense(tiny_run, capsys, argv, flag):
@@ -430,3 +433,22 @@ def test_reach_summary_counts_unreached_and_failed_setups():
     assert out["reach_error_median"] == pytest.approx(np.median([0.0, 0.01, REACH_TOL * 0.99, 0.5, 2.0]))
     assert reach_summary(np.zeros(4)) == {"reach_error_median": 0.0, "reach_error_max": 0.0, "unreached": 0.0,
                                           "setup_failed": 0.0}
+
+
+def test_cli_eq_radius_reaches_the_sublevel_estimate(tiny_run, tmp_path):
+    # A radius wider than the box leaves every point out of the condition: nothing can
+    # bound {V < c}, so the whole grid is inside it, whatever the trained V and policy.
+    import shutil
+
+    from sacla_jax.cli import main
+
+    run = tmp_path / "tiny"
+    shutil.copytree(tiny_run, run)
+    args = ["--points", "5", "--estimators", "wm_mean", "--no-surface"]
+    assert main(["evaluate", str(run), *args, "--eq-radius", "100"]) == 0
+    result = json.loads((run / "roa.json").read_text())
+    assert result["eq_radius"] == 100.0
+    assert all(row["sublevel_wm_mean"] == 100.0 for row in result["runs"])
+    assert main(["evaluate", str(run), *args]) == 0  # the default: the equilibrium alone
+    rows = json.loads((run / "roa.json").read_text())["runs"]
+    assert any(row["sublevel_wm_mean"] < 100.0 for row in rows)

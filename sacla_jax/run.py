@@ -7,6 +7,7 @@ Run directory layout:
   checkpoints/     orbax checkpoints of the full TrainState (params, optimisers, buffer,
                    env states, keys, step)
   summary.json     written last: the run is finished and is never overwritten silently
+Beside it, `.RUN.lock` names the one process training it (run_lock).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 
 from sacla_jax.checkpoint import latest_step, read_json, restore_state, save_state, write_json_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
+from sacla_jax.run_lock import hold
 from sacla_jax.segments import SegmentsError, append_segment, describe, read_segments, segment_record
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
 
@@ -285,6 +287,11 @@ def train(
     if config is None and not resume:
         raise ConfigError("config: give a configuration, or resume an existing run")
     out = Path(out)
+    with hold(out, RunDirError):  # before any check: a second trainer must not even truncate metrics
+        return _train_locked(config, out, resume, overwrite, progress, log, tensorboard)
+
+
+def _train_locked(config, out, resume, overwrite, progress, log, tensorboard) -> dict:
     config = prepare_run_dir(out, config, resume, overwrite)
     if resume:
         try:  # read now: a corrupt timing log must stop the run before, not after, training

@@ -401,3 +401,41 @@ def test_a_non_finite_observation_flags_the_run_at_its_step(pendulum):
     health = jax.device_get(state.runs.health)
     assert bool(health.failed[0]) and int(health.step[0]) == 3
     assert HEALTH_QUANTITIES[int(health.quantity[0])] == "observation"
+
+
+def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path):
+    # A second `train --resume` while a live process holds the lock must change nothing; a
+    # lock left by a process that is gone (SIGKILL, a restarted machine) is taken over.
+    import os
+    import socket
+    import subprocess
+
+    from sacla_jax.run import RunDirError
+    from sacla_jax.run_lock import lock_path
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    shutil.rmtree(copy / "checkpoints" / "300")
+    (copy / "summary.json").unlink()
+    lock = lock_path(copy)
+    assert lock == tmp_path / ".copy.lock"
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        lock.write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname(), "started": "then"}))
+        before = {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()}
+        with pytest.raises(RunDirError, match=f"being trained by process {sleeper.pid} .*kill -INT {sleeper.pid}"):
+            train(None, copy, resume=True, **quiet)
+        assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
+        assert latest_step(copy / "checkpoints") == 150 and lock.is_file()  # not ours to remove
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    train(None, copy, resume=True, **quiet)  # the sleeper is gone: its lock is stale
+    assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+    assert not lock.exists()  # released at the end
+    # a lock cut short while being written holds no pid: stale as well
+    lock.write_text('{"pid": ')
+    (copy / "summary.json").unlink()
+    shutil.rmtree(copy / "checkpoints" / "300")
+    train(None, copy, resume=True, **quiet)
+    assert not lock.exists() and os.path.isfile(copy / "summary.json")

@@ -1,0 +1,79 @@
+"""One training process per run directory: a lock file beside it names the process.
+
+Two `sacla-jax train` processes on one run directory (a `--resume` started twice, by hand or
+by a script that outlives a session) would interleave metrics rows, checkpoints and
+segments. The lock lives beside the directory (`.RUN.lock`), not in it, so it also guards a
+directory that `--overwrite` deletes and one that does not exist yet. A lock whose process
+is gone (killed, or the machine restarted) is stale and is taken over.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+
+def lock_path(run_dir: Path) -> Path:
+    run_dir = Path(run_dir).absolute()
+    return run_dir.parent / f".{run_dir.name}.lock"
+
+
+def _holder(path: Path) -> dict | None:
+    """The lock's content, or None when it is empty or cut short (its writer died)."""
+    try:
+        holder = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+
+
+def _alive(holder: dict) -> bool:
+    if holder.get("host") != socket.gethostname():
+        return True  # another machine's process: nothing here can tell, so it is not taken over
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # exists, another user's
+    return True
+
+
+def _refusal(run_dir: Path, path: Path, holder: dict) -> str:
+    pid, host = holder["pid"], holder.get("host")
+    here = host == socket.gethostname()
+    stop = f"`kill -INT {pid}` checkpoints and stops it" if here else f"it runs on {host}"
+    return (f"{run_dir} is being trained by process {pid} on {host} since {holder.get('started')}; "
+            f"wait for it to end ({stop}). If that process is gone, delete {path}")
+
+
+@contextlib.contextmanager
+def hold(run_dir: Path, error: type[Exception]):
+    """Hold the lock of `run_dir` for the `with` block; raise `error` if a live process holds it."""
+    path = lock_path(run_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    me = {"pid": os.getpid(), "host": socket.gethostname(),
+          "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = _holder(path)
+            if holder is not None and _alive(holder):
+                raise error(_refusal(Path(run_dir), path, holder)) from None
+            path.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            json.dump(me, fh)
+        break
+    else:
+        raise error(f"{path}: could not take the lock of {run_dir} (another process keeps taking it)")
+    try:
+        yield path
+    finally:
+        if _holder(path) == me:  # never remove a lock some other process took over
+            path.unlink(missing_ok=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 
 def lock_path(run_dir: Path) -> Path:
-    run_dir = Path(run_dir).absolute()
+    run_dir = Path(run_dir).resolve()  # one lock however the directory is named (symlinks, ..)
     return run_dir.parent / f".{run_dir.name}.lock"
 
 
@@ -41,6 +41,12 @@ def _alive(holder: dict) -> bool:
     except PermissionError:
         return True  # exists, another user's
     return True
+
+
+def holder(run_dir: Path) -> int | None:
+    """The pid of the live process that holds the lock of `run_dir`, or None."""
+    found = _holder(lock_path(run_dir))
+    return found["pid"] if found is not None and _alive(found) else None
 
 
 def _refusal(run_dir: Path, path: Path, holder: dict) -> str:

@@ -418,7 +418,7 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path):
     shutil.rmtree(copy / "checkpoints" / "300")
     (copy / "summary.json").unlink()
     lock = lock_path(copy)
-    assert lock == tmp_path / ".copy.lock"
+    assert lock == tmp_path.resolve() / ".copy.lock"
     sleeper = subprocess.Popen(["sleep", "60"])
     try:
         lock.write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname(), "started": "then"}))

@@ -1,0 +1,284 @@
+"""`python -m experiments.parts`: the paper grid trained in parts, one session at a time.
+
+On a 2-core CPU the 5-seed Fetch grid takes about 14 h in one program, more than a session,
+and a run directory lives only as long as its machine. One part (one seed of two methods)
+trains to the full length in about 2-2.5 h. A run's keys depend only on its seed, so the
+parts are the very runs the one program would train, and `sacla-jax merge` joins them.
+
+  python -m experiments.parts status --env fetch_reach   # every part: archived, training, new
+  python -m experiments.parts next --env fetch_reach     # the command the next part needs
+  python -m experiments.parts next --env fetch_reach --start  # run it detached (setsid, nice)
+  python -m experiments.parts archive runs/parts/fetch_reach/a0
+  python -m experiments.parts merge --env fetch_reach runs/fetch_reach-parts
+
+A part trains into runs/parts/ENV/NAME (NAME = method-group letter + seed: a0 is the first
+two methods with seed 0). Once trained and evaluated, `archive` checks its config against
+the grid's and copies its small files into experiments/results/parts/ENV/NAME, which git
+keeps: roa_points.npz without its per-point state arrays, which no figure reads and which
+are three quarters of it. `merge` joins the archived parts of the seeds every method group
+has finished into one run directory, for `sacla-jax plot` and `experiments.paper
+--report-only`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from string import ascii_lowercase
+
+from experiments.paper import grid_config
+
+HERE = Path(__file__).parent
+ARCHIVE = HERE / "results" / "parts"
+RUNS = Path("runs") / "parts"
+COPIED = ("config.json", "runs.json", "metrics.jsonl", "summary.json")  # and roa.json, rewritten
+# 16-d states per point and run: diagnostics (evaluate keeps them), not read by any figure
+STATE_ARRAYS = ("true_next", "true_start", "wm_mean", "wm_std")
+METHODS_PER_PART = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    name: str
+    seed: int
+    config: object  # sacla_jax.config.Config: the grid's, with this part's methods and seed
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return self.config.methods
+
+
+def plan(grid) -> list[Part]:
+    """The parts of the grid `grid` (a Config), seed by seed: a0, b0, a1, b1, ... for its
+    methods in groups of two."""
+    groups = [grid.methods[i:i + METHODS_PER_PART] for i in range(0, len(grid.methods), METHODS_PER_PART)]
+    return [Part(f"{letter}{seed}", seed, dataclasses.replace(grid, methods=group, seeds=1, seed_offset=seed))
+            for seed in range(grid.seed_offset, grid.seed_offset + grid.seeds)
+            for letter, group in zip(ascii_lowercase, groups, strict=False)]
+
+
+def paper_parts(env: str, steps: int | None = None) -> list[Part]:
+    """The parts of the paper grid of experiments/configs/ENV.json."""
+    return plan(grid_config(env, steps))
+
+
+def check_part(run: Path, part: Part) -> None:
+    """ConfigError naming the field when `run` was not trained with `part`'s config: merge
+    would refuse it only sessions later, once every part is done."""
+    from sacla_jax.checkpoint import read_json
+    from sacla_jax.config import Config, ConfigError
+
+    theirs = Config.from_dict(read_json(run / "config.json", ConfigError, "RUN: ")).to_dict()
+    for name, want in part.config.to_dict().items():
+        if theirs.get(name) != want:
+            raise ConfigError(f"{name}: {run / 'config.json'} has {theirs.get(name)!r}, part {part.name} of "
+                              f"the {part.config.env} grid needs {want!r}; train it with `parts next`")
+
+
+def find_part(run: Path, parts: list[Part]) -> Part:
+    """The part `run` holds, known by its methods and seed."""
+    from sacla_jax.checkpoint import read_json
+    from sacla_jax.config import ConfigError
+
+    raw = read_json(run / "config.json", ConfigError, "RUN: ")
+    for part in parts:
+        if tuple(raw.get("methods", ())) == part.methods and raw.get("seed_offset") == part.seed \
+                and raw.get("seeds") == 1:
+            return part
+    raise ConfigError(f"RUN: {run} (methods {raw.get('methods')}, seeds {raw.get('seeds')} from "
+                      f"{raw.get('seed_offset')}) is none of the parts: {', '.join(p.name for p in parts)}")
+
+
+def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, str]:
+    """(state, detail): archived, archive (evaluated), evaluate (trained), running (a live
+    process holds its lock), training (resumable) or new."""
+    from sacla_jax.checkpoint import latest_step, read_json
+    from sacla_jax.config import ConfigError
+    from sacla_jax.run_lock import holder
+
+    env = part.config.env
+    if (archive / env / part.name / "roa.json").is_file():
+        return "archived", str(archive / env / part.name)
+    run = runs / env / part.name
+    if not (run / "config.json").is_file():
+        return "new", str(run)
+    check_part(run, part)
+    if (pid := holder(run)) is not None:
+        return "running", f"{run}: process {pid} trains it (checkpoint {latest_step(run / 'checkpoints') or 0:,})"
+    if (run / "summary.json").is_file():
+        roa = read_json(run / "roa.json", ConfigError, "RUN: ") if (run / "roa.json").is_file() else {}
+        return ("archive" if roa.get("step") == part.config.total_steps else "evaluate"), str(run)
+    step = latest_step(run / "checkpoints") or 0
+    return "training", f"{run} (checkpoint {step:,} of {part.config.total_steps:,})"
+
+
+def command(part: Part, what: str, runs: Path = RUNS) -> list[str]:
+    """The command that takes `part` on from state `what`. A new part gets the flags of its
+    methods and seed, and --set for every field where the grid differs from the env preset."""
+    from sacla_jax.config import preset
+
+    run = str(runs / part.config.env / part.name)
+    exe = [sys.executable, "-m", "sacla_jax"]
+    if what == "new":
+        cfg = part.config
+        flags = {"methods": cfg.methods, "seeds": 1, "seed_offset": cfg.seed_offset, "total_steps": cfg.total_steps}
+        base, want = preset(cfg.env, **flags).to_dict(), cfg.to_dict()
+        sets = [f"{k}={json.dumps(v)}" for k, v in want.items() if v != base[k]]
+        return exe + ["train", "--env", cfg.env, "--methods", ",".join(cfg.methods), "--seeds", "1",
+                      "--seed-offset", str(cfg.seed_offset), "--steps", str(cfg.total_steps), "--out", run,
+                      *[arg for item in sets for arg in ("--set", item)], "--no-progress"]
+    if what == "training":
+        return exe + ["train", "--resume", run, "--no-progress"]
+    if what == "evaluate":
+        return exe + ["evaluate", run]
+    if what == "archive":
+        return [sys.executable, "-m", "experiments.parts", "archive", run]
+    raise ValueError(f"{part.name} is {what}: nothing to run")
+
+
+def archive_part(run: Path, parts: list[Part], archive: Path = ARCHIVE) -> Path:
+    """Copy the finished, evaluated `run`'s small files into the archive; return where."""
+    import numpy as np
+
+    from sacla_jax.checkpoint import file_sha256, points_mismatch, read_json, write_json_atomic, write_npz_atomic
+    from sacla_jax.config import ConfigError
+
+    run = Path(run)
+    part = find_part(run, parts)
+    check_part(run, part)
+    for name in COPIED + ("roa.json", "roa_points.npz"):
+        if not (run / name).is_file():
+            raise ConfigError(f"RUN: {run} has no {name}: archive a part once it is trained and evaluated")
+    roa = read_json(run / "roa.json", ConfigError, "RUN: ")
+    if why := points_mismatch(run, roa):
+        raise ConfigError(f"RUN: {why}")
+    if roa.get("step") != part.config.total_steps:
+        raise ConfigError(f"roa.json: {run} was evaluated at step {roa.get('step')}, not at the end "
+                          f"({part.config.total_steps}); run `sacla-jax evaluate {run}`")
+    _check_like_archived(run, roa, part, archive)
+    dest = archive / part.config.env / part.name
+    if (dest / "roa.json").is_file():
+        raise ConfigError(f"RUN: part {part.name} is archived already, in {dest}; remove that folder to replace it")
+    dest.mkdir(parents=True, exist_ok=True)
+    with np.load(run / "roa_points.npz") as data:
+        slim = {k: data[k] for k in data.files
+                if not any(k == s or k.startswith(s + "_") for s in STATE_ARRAYS)}
+    write_npz_atomic(dest / "roa_points.npz", slim)
+    for name in COPIED:
+        (dest / name).write_bytes((run / name).read_bytes())
+    # roa.json last, naming the slim npz: its presence marks the part archived
+    write_json_atomic(dest / "roa.json", {**roa, "points_sha256": file_sha256(dest / "roa_points.npz")})
+    return dest
+
+
+def _check_like_archived(run: Path, roa: dict, part: Part, archive: Path) -> None:
+    """The evaluation settings of `run` are those of the parts archived before it, which
+    merge needs: an odd one is refused now rather than at the merge, sessions later."""
+    from sacla_jax.checkpoint import read_json
+    from sacla_jax.config import ConfigError
+    from sacla_jax.merge import ROA_OWN
+
+    for other in sorted((archive / part.config.env).glob("*/roa.json")):
+        theirs = read_json(other, ConfigError, "archive: ")
+        for name in sorted((set(roa) | set(theirs)) - set(ROA_OWN)):
+            if roa.get(name) != theirs.get(name):
+                raise ConfigError(f"roa.json {name}: {run} has {roa.get(name)!r}, the archived {other.parent} "
+                                  f"{theirs.get(name)!r}; evaluate every part with the same settings")
+        return
+
+
+def complete_seeds(parts: list[Part], archive: Path = ARCHIVE) -> list[Part]:
+    """The archived parts of the leading seeds whose every method group is archived."""
+    done = []
+    for seed in dict.fromkeys(p.seed for p in parts):
+        group = [p for p in parts if p.seed == seed]
+        if not all((archive / p.config.env / p.name / "roa.json").is_file() for p in group):
+            break  # merge needs one contiguous range of seeds
+        done += group
+    return done
+
+
+def _start_detached(argv: list[str], log: Path) -> int:
+    """Start `argv` in its own session at nice 19, output to `log`; return its pid."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("ab") as out, open(os.devnull, "rb") as devnull:
+        proc = subprocess.Popen(["nice", "-n", "19", *argv], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=devnull, start_new_session=True)
+    return proc.pid
+
+
+def _status(args, parts: list[Part]) -> None:
+    for part in parts:
+        what, detail = state(part, args.runs, args.archive)
+        print(f"{part.name:<4} {','.join(part.methods):<22} seed {part.seed}  {what:<9} {detail}")
+    done = complete_seeds(parts, args.archive)
+    print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
+          f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
+
+
+def _next(args, parts: list[Part]) -> None:
+    pending = ((p, *state(p, args.runs, args.archive)) for p in parts)
+    part, what, detail = next(((p, w, d) for p, w, d in pending if w != "archived"), (None, None, None))
+    if part is None:
+        print(f"every part is archived: python -m experiments.parts merge --env {args.env} OUT")
+        return
+    print(f"part {part.name} ({', '.join(part.methods)}, seed {part.seed}) is {what}: {detail}")
+    if what == "running":
+        return  # one part at a time: two would share the same cores
+    argv = command(part, what, args.runs)
+    if what == "evaluate":  # and archive it once evaluated
+        argv = ["bash", "-c", f"{shlex.join(argv)} && {shlex.join(command(part, 'archive', args.runs))}"]
+    print(shlex.join(argv))
+    if args.start:
+        log = args.runs / args.env / f"{part.name}.log"
+        print(f"started as process {_start_detached(argv, log)}, output in {log}")
+
+
+def _merge(args, parts: list[Part]) -> None:
+    from sacla_jax.config import ConfigError
+    from sacla_jax.merge import describe, merge_dirs
+
+    done = complete_seeds(parts, args.archive)
+    if not done:
+        raise ConfigError("merge: no seed has all its parts archived yet (see `parts status`)")
+    inputs = [args.archive / args.env / p.name for p in done]
+    for part, path in zip(done, inputs, strict=True):
+        check_part(path, part)  # archived under this grid's names, but maybe of another grid
+    print(describe(merge_dirs(args.path, inputs, overwrite=args.overwrite)))
+
+
+def main(argv=None) -> int:
+    from sacla_jax.config import ConfigError
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=("status", "next", "archive", "merge"))
+    parser.add_argument("path", nargs="?", type=Path, help="archive: the part's run directory; merge: OUT")
+    parser.add_argument("--env", default="fetch_reach", choices=("pendulum", "fetch_reach"))
+    parser.add_argument("--start", action="store_true", help="next: run the command detached, log beside the run")
+    parser.add_argument("--overwrite", action="store_true", help="merge: replace OUT")
+    parser.add_argument("--runs", type=Path, default=RUNS, help=f"where parts train (default {RUNS})")
+    parser.add_argument("--archive", type=Path, default=ARCHIVE, help="where finished parts are kept "
+                        "(default experiments/results/parts)")
+    args = parser.parse_args(argv)
+    if args.what in ("archive", "merge") and args.path is None:
+        parser.error("archive needs the part's run directory" if args.what == "archive" else "merge needs OUT")
+    parts = paper_parts(args.env)
+    try:
+        if args.what == "archive":
+            print(f"archived into {archive_part(args.path, parts, args.archive)}")
+        else:
+            {"status": _status, "next": _next, "merge": _merge}[args.what](args, parts)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""experiments.parts: a grid trained part by part, archived, and merged into the one program's files.
+
+Fake run directories in the real layout (tests.test_merge.fake_run): no training, no compile."""
+
+import json
+import shutil
+import socket
+import subprocess
+
+import numpy as np
+import pytest
+
+from experiments import parts as P
+from sacla_jax.config import ConfigError, preset
+from tests.test_merge import METHODS, SMALL, _rng, assert_same_dirs, fake_run, read_npz
+
+GRID = preset("pendulum", methods=METHODS, seeds=2, **SMALL)
+STATES = ("true_next", "wm_mean", "true_start_goalbox")  # what archive leaves out
+
+
+def add_arrays(path, states=True):
+    """Per-run arrays evaluate writes beside the fake's: lie_wm_mean (kept by archive, and
+    named like the dropped wm_mean) and, with `states`, 16-d-like state arrays (dropped)."""
+    runs = json.loads((path / "runs.json").read_text())
+    arrays = read_npz(path / "roa_points.npz")
+    n = len(arrays["points"])
+    per_run = [_rng(r["method"], r["seed"], "extra") for r in runs]
+    arrays["lie_wm_mean"] = np.stack([g.normal(size=n) for g in per_run]).astype(np.float32)
+    if states:
+        for name in STATES:
+            arrays[name] = np.stack([g.normal(size=(n, 4)) for g in per_run]).astype(np.float32)
+    np.savez_compressed(path / "roa_points.npz", **arrays)
+    return path
+
+
+def part_run(root, part, **overrides):
+    """A trained and evaluated fake of `part` where `parts next` would train it."""
+    return add_arrays(fake_run(root / "pendulum" / part.name, part.methods, seeds=1, seed_offset=part.seed,
+                               **overrides))
+
+
+def test_plan_holds_every_run_of_the_paper_grid_once():
+    from experiments.paper import grid_config
+
+    for env in ("pendulum", "fetch_reach"):
+        grid = grid_config(env, None)
+        plan = P.paper_parts(env)
+        assert [p.name for p in plan] == [f"{g}{s}" for s in range(5) for g in "ab"]
+        held = [(r["method"], r["seed"]) for p in plan for r in p.config.runs()]
+        assert sorted(held) == sorted((r["method"], r["seed"]) for r in grid.runs())  # each once
+        for part in plan:
+            mine, theirs = part.config.to_dict(), grid.to_dict()
+            assert {k for k in mine if mine[k] != theirs[k]} <= {"methods", "seeds", "seed_offset"}
+            assert part.config.seeds == 1 and len(part.methods) == 2
+
+
+def test_the_train_command_makes_the_parts_config(monkeypatch, tmp_path):
+    # independent of parts.py: the CLI's own parsing turns the command into a Config
+    import sacla_jax.run
+    from sacla_jax.cli import main
+
+    got = []
+    monkeypatch.setattr(sacla_jax.run, "train", lambda config, out, **kw: got.append((config, out)))
+    for part in P.plan(GRID)[:3] + P.paper_parts("fetch_reach")[:1]:
+        argv = P.command(part, "new", tmp_path)
+        assert argv[1:3] == ["-m", "sacla_jax"]
+        assert main(argv[3:]) == 0
+        config, out = got.pop()
+        assert config == part.config and str(out) == str(tmp_path / part.config.env / part.name)
+    assert "--set" in P.command(P.plan(GRID)[0], "new", tmp_path)  # SMALL differs from the preset
+
+
+def test_parts_archived_and_merged_equal_the_one_program_directory(tmp_path, capsys):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    original = add_arrays(fake_run(tmp_path / "grid", METHODS, seeds=2), states=False)
+    plan = P.plan(GRID)
+    for part in reversed(plan):  # any order
+        dest = P.archive_part(part_run(runs, part), plan, archive)
+        assert dest == archive / "pendulum" / part.name
+        assert P.state(part, runs, archive)[0] == "archived"
+        kept = read_npz(dest / "roa_points.npz")
+        assert not set(STATES) & set(kept) and "lie_wm_mean" in kept
+    assert P.complete_seeds(plan, archive) == plan
+    # `parts merge` joins the paper grid's parts: these are of a shortened one, and it says so
+    assert P.main(["merge", str(tmp_path / "merged"), "--env", "pendulum", "--archive", str(archive)]) == 2
+    assert "total_steps: " in capsys.readouterr().err and not (tmp_path / "merged").exists()
+    from sacla_jax.merge import merge_dirs
+
+    merge_dirs(tmp_path / "merged", [archive / "pendulum" / p.name for p in plan])
+    assert_same_dirs(tmp_path / "merged", original)  # the state arrays aside, which no figure reads
+
+
+def test_state_follows_a_part_from_new_to_archived(tmp_path):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    part = P.plan(GRID)[1]
+    assert P.state(part, runs, archive)[0] == "new"
+    run = part_run(runs, part)
+    (run / "summary.json").rename(tmp_path / "summary.json")
+    assert P.state(part, runs, archive)[0] == "training"
+    assert P.command(part, "training", runs)[3:] == ["train", "--resume", str(run), "--no-progress"]
+    from sacla_jax.run_lock import lock_path
+
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        lock_path(run).write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname()}))
+        what, detail = P.state(part, runs, archive)
+        assert what == "running" and f"process {sleeper.pid}" in detail
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    assert P.state(part, runs, archive)[0] == "training"  # its trainer is gone
+    (tmp_path / "summary.json").rename(run / "summary.json")
+    assert P.state(part, runs, archive)[0] == "archive"  # evaluated at its last step
+    roa = json.loads((run / "roa.json").read_text())
+    (run / "roa.json").write_text(json.dumps({**roa, "step": 200}))
+    assert P.state(part, runs, archive)[0] == "evaluate"
+
+
+def test_archive_refuses_what_merge_would_refuse_later(tmp_path):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    plan = P.plan(GRID)
+    a0, b0, a1 = plan[:3]
+    odd = part_run(tmp_path / "odd", a0, nlf_lr=1e-2)
+    with pytest.raises(ConfigError, match=r"nlf_lr: .*odd.* has 0\.01, part a0 .* needs 0\.0003"):
+        P.archive_part(odd, plan, archive)
+    with pytest.raises(ConfigError, match="is none of the parts"):
+        P.archive_part(fake_run(tmp_path / "two", ("sac", "sacla:0.5"), seeds=2, **SMALL), plan, archive)
+    unevaluated = fake_run(tmp_path / "raw" / "pendulum" / "a0", a0.methods, seeds=1, evaluated=False)
+    with pytest.raises(ConfigError, match="has no roa.json"):
+        P.archive_part(unevaluated, plan, archive)
+    early = part_run(tmp_path / "early", a0)
+    roa = json.loads((early / "roa.json").read_text())
+    (early / "roa.json").write_text(json.dumps({**roa, "step": 200}))
+    with pytest.raises(ConfigError, match="evaluated at step 200, not at the end"):
+        P.archive_part(early, plan, archive)
+    assert not archive.exists()  # nothing written by a refusal
+    P.archive_part(part_run(runs, a0), plan, archive)
+    with pytest.raises(ConfigError, match="archived already"):
+        P.archive_part(runs / "pendulum" / "a0", plan, archive)
+    other = part_run(runs, b0)
+    roa = json.loads((other / "roa.json").read_text())
+    (other / "roa.json").write_text(json.dumps({**roa, "num_samples": 8}))
+    with pytest.raises(ConfigError, match="roa.json num_samples: .* has 8, the archived .*a0 4"):
+        P.archive_part(other, plan, archive)
+    assert not (archive / "pendulum" / "b0").exists()
+    # a seed with a group missing ends what merge may join (seeds must be contiguous)
+    P.archive_part(part_run(runs, a1), plan, archive)
+    assert P.complete_seeds(plan, archive) == []
+    shutil.rmtree(other)
+    P.archive_part(part_run(runs, b0), plan, archive)
+    assert P.complete_seeds(plan, archive) == [a0, b0]
+
+
+def test_cli_next_names_the_part_and_its_command(tmp_path, capsys):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    args = ["--env", "fetch_reach", "--runs", str(runs), "--archive", str(archive)]
+    assert P.main(["next", *args]) == 0
+    out = capsys.readouterr().out
+    assert "part a0 (sac, sacla:0.5, seed 0) is new" in out
+    assert f"--seed-offset 0 --steps 320000 --out {runs}/fetch_reach/a0" in out
+    assert P.main(["status", *args]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 11 and lines[-1].startswith("0 of 10 parts archived")
+    assert P.main(["archive", str(tmp_path / "nothing"), *args]) == 2
+    assert "config.json" in capsys.readouterr().err

@@ -96,8 +96,12 @@ def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str
     runs = len(config["methods"]) * config["seeds"]
     merged_path = run_dir / "merged_from.json"
     if merged_path.is_file():  # `sacla-jax merge` joined parts trained as separate programs
-        programs = len(json.loads(merged_path.read_text())["inputs"])
-        how = f"in {programs} programs (split by method, same seeds; joined with sacla-jax merge)"
+        inputs = json.loads(merged_path.read_text())["inputs"]
+        by_method = len({tuple(i["methods"]) for i in inputs}) > 1
+        by_seed = len({tuple(i["seeds"]) for i in inputs}) > 1
+        split = {(True, False): "split by method, same seeds", (False, True): "split by seed, same methods",
+                 (True, True): "split by method and by seed"}.get((by_method, by_seed), "split")
+        how = f"in {len(inputs)} programs ({split}; joined with sacla-jax merge)"
         if summary:
             return f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
         return (f"training reached step {roa['step']:,} of {config['total_steps']:,} "

@@ -528,6 +528,14 @@ def test_paper_report_names_the_programs_of_a_merged_grid(tmp_path):
     text = report(tmp_path / "merged")
     assert "training reached step 300 of 300" in text and "8 runs in 2 programs" in text
     assert "one program" not in text
+    # the parts of experiments.parts: a seed of two methods each
+    parts = [fake_run(tmp_path / f"{g}{s}", METHODS[2 * i:2 * i + 2], seeds=1, seed_offset=s)
+             for s in range(2) for i, g in enumerate("ab")]
+    merge_dirs(tmp_path / "by_both", parts)
+    assert "in 4 programs (split by method and by seed; " in report(tmp_path / "by_both")
+    by_seed = [fake_run(tmp_path / "s0", seeds=1), fake_run(tmp_path / "s1", seeds=1, seed_offset=1)]
+    merge_dirs(tmp_path / "by_seed", by_seed)
+    assert "in 2 programs (split by seed, same methods; " in report(tmp_path / "by_seed")
 
 
 def test_paper_report_says_where_the_arm_does_not_reach(tmp_path):

@@ -106,11 +106,13 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
     if (archive / env / part.name / "roa.json").is_file():
         return "archived", str(archive / env / part.name)
     run = runs / env / part.name
+    if (pid := holder(run)) is not None:  # before config.json: a new trainer compiles before writing it
+        if (run / "config.json").is_file():
+            check_part(run, part)
+        return "running", f"{run}: process {pid} trains it (checkpoint {latest_step(run / 'checkpoints') or 0:,})"
     if not (run / "config.json").is_file():
         return "new", str(run)
     check_part(run, part)
-    if (pid := holder(run)) is not None:
-        return "running", f"{run}: process {pid} trains it (checkpoint {latest_step(run / 'checkpoints') or 0:,})"
     if (run / "summary.json").is_file():
         roa = read_json(run / "roa.json", ConfigError, "RUN: ") if (run / "roa.json").is_file() else {}
         return ("archive" if roa.get("step") == part.config.total_steps else "evaluate"), str(run)

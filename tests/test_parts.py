@@ -94,6 +94,10 @@ def test_state_follows_a_part_from_new_to_archived(tmp_path):
     runs, archive = tmp_path / "runs", tmp_path / "archive"
     part = P.plan(GRID)[1]
     assert P.state(part, runs, archive)[0] == "new"
+    from sacla_jax.run_lock import hold
+
+    with hold(runs / "pendulum" / part.name, RuntimeError):  # a trainer that is still compiling
+        assert P.state(part, runs, archive)[0] == "running"
     run = part_run(runs, part)
     (run / "summary.json").rename(tmp_path / "summary.json")
     assert P.state(part, runs, archive)[0] == "training"

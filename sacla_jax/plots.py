@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.ticker import FuncFormatter  # noqa: E402
+from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 
 from sacla_jax.checkpoint import points_mismatch, read_json  # noqa: E402
 from sacla_jax.checkpoint import read_metrics as _read_metrics  # noqa: E402
@@ -328,6 +328,9 @@ def lie_scatter(wm_lies: dict, true_lies: dict, titles: dict, path: Path, estima
             ax.axvline(0, color="0.5", lw=0.4)
             ax.set_xlim(-lim, lim)
             ax.set_ylim(-lim, lim)
+            for axis in (ax.xaxis, ax.yaxis):  # Fetch LVs are ~1e-4: five long labels would overlap
+                axis.set_major_locator(MaxNLocator(nbins=3, symmetric=True))
+            ax.ticklabel_format(style="sci", scilimits=(-2, 3))
             agree = 100.0 * np.mean((a < 0) == (b < 0)) if a.size else float("nan")
             ax.set_title(f"{titles.get(method, method_label(method))}\nsign agrees {agree:.1f}%")
             ax.set_xlabel("true LV")

@@ -162,3 +162,24 @@ def test_plot_cli_on_an_empty_folder_fails_clearly(tmp_path, capsys):
     assert "evaluate" in capsys.readouterr().err
     assert main(["plot", str(tmp_path / "nowhere")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1e-2, 3.0])
+def test_fig5_tick_labels_do_not_overlap(tmp_path, monkeypatch, scale):
+    # Fetch LVs are ~1e-4: at column width, default ticks ("-0.0005", "0.0000", ...) ran
+    # into each other. Every tick label's box must stay clear of its neighbours'.
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig) or path)
+    g = np.random.default_rng(0)
+    lies = {m: scale * g.normal(size=500) for m in ("sac", "sacla:0.5")}
+    plots.lie_scatter(lies, {m: 0.1 * v for m, v in lies.items()}, {}, tmp_path / "f.png", "wm_sample")
+    (fig,) = figures
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        for labels in (ax.get_xticklabels(), ax.get_yticklabels()):
+            boxes = [t.get_window_extent(renderer) for t in labels if t.get_text() and t.get_visible()]
+            assert len(boxes) >= 2
+            for a, b in zip(boxes, boxes[1:], strict=False):
+                assert not a.overlaps(b), [t.get_text() for t in labels]
+    matplotlib.pyplot.close(fig)

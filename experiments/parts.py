@@ -8,6 +8,7 @@ parts are the very runs the one program would train, and `sacla-jax merge` joins
   python -m experiments.parts status --env fetch_reach   # every part: archived, training, new
   python -m experiments.parts next --env fetch_reach     # the command the next part needs
   python -m experiments.parts next --env fetch_reach --start  # run it detached (setsid, nice)
+  python -m experiments.parts stop --env fetch_reach     # SIGINT: the trainer checkpoints and exits
   python -m experiments.parts archive runs/parts/fetch_reach/a0
   python -m experiments.parts merge --env fetch_reach runs/fetch_reach-parts
 
@@ -242,6 +243,23 @@ def _next(args, parts: list[Part]) -> None:
         print(f"started as process {_start_detached(argv, log)}, output in {log}")
 
 
+def _stop(args, parts: list[Part]) -> None:
+    """SIGINT to every part's live trainer: it finishes its chunk, checkpoints and exits."""
+    import signal
+
+    from sacla_jax.run_lock import holder
+
+    stopped = 0
+    for part in parts:
+        if (pid := holder(args.runs / args.env / part.name)) is not None:
+            os.kill(pid, signal.SIGINT)
+            stopped += 1
+            print(f"part {part.name}: sent SIGINT to process {pid}; it checkpoints and exits "
+                  f"(about one log interval), `next --start` resumes it")
+    if not stopped:
+        print("no part is being trained")
+
+
 def _merge(args, parts: list[Part]) -> None:
     from sacla_jax.config import ConfigError
     from sacla_jax.merge import describe, merge_dirs
@@ -259,7 +277,7 @@ def main(argv=None) -> int:
     from sacla_jax.config import ConfigError
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("status", "next", "archive", "merge"))
+    parser.add_argument("what", choices=("status", "next", "stop", "archive", "merge"))
     parser.add_argument("path", nargs="?", type=Path, help="archive: the part's run directory; merge: OUT")
     parser.add_argument("--env", default="fetch_reach", choices=("pendulum", "fetch_reach"))
     parser.add_argument("--start", action="store_true", help="next: run the command detached, log beside the run")
@@ -275,7 +293,7 @@ def main(argv=None) -> int:
         if args.what == "archive":
             print(f"archived into {archive_part(args.path, parts, args.archive)}")
         else:
-            {"status": _status, "next": _next, "merge": _merge}[args.what](args, parts)
+            {"status": _status, "next": _next, "stop": _stop, "merge": _merge}[args.what](args, parts)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -167,3 +167,22 @@ def test_cli_next_names_the_part_and_its_command(tmp_path, capsys):
     assert len(lines) == 11 and lines[-1].startswith("0 of 10 parts archived")
     assert P.main(["archive", str(tmp_path / "nothing"), *args]) == 2
     assert "config.json" in capsys.readouterr().err
+
+
+def test_cli_stop_interrupts_the_trainer_that_holds_a_parts_lock(tmp_path, capsys):
+    from sacla_jax.run_lock import lock_path
+
+    runs = tmp_path / "runs"
+    args = ["--env", "fetch_reach", "--runs", str(runs), "--archive", str(tmp_path / "archive")]
+    assert P.main(["stop", *args]) == 0 and "no part is being trained" in capsys.readouterr().out
+    (runs / "fetch_reach").mkdir(parents=True)
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        held = {"pid": sleeper.pid, "host": socket.gethostname()}
+        lock_path(runs / "fetch_reach" / "b0").write_text(json.dumps(held))
+        assert P.main(["stop", *args]) == 0
+        assert f"part b0: sent SIGINT to process {sleeper.pid}" in capsys.readouterr().out
+        assert sleeper.wait(timeout=10) == -2  # SIGINT, which the trainer turns into checkpoint-and-exit
+    finally:
+        sleeper.kill()
+        sleeper.wait()

@@ -23,7 +23,7 @@ def lock_path(run_dir: Path) -> Path:
 
 
 def _holder(path: Path) -> dict | None:
-    """The lock's content, or None when it is empty or cut short (its writer died)."""
+    """The lock's content, or None when it is missing or unreadable."""
     try:
         holder = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
@@ -64,20 +64,29 @@ def hold(run_dir: Path, error: type[Exception]):
     path.parent.mkdir(parents=True, exist_ok=True)
     me = {"pid": os.getpid(), "host": socket.gethostname(),
           "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    for _ in range(3):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _holder(path)
-            if holder is not None and _alive(holder):
-                raise error(_refusal(Path(run_dir), path, holder)) from None
-            path.unlink(missing_ok=True)  # stale: its process is gone
-            continue
-        with os.fdopen(fd, "w") as fh:
-            json.dump(me, fh)
-        break
-    else:
-        raise error(f"{path}: could not take the lock of {run_dir} (another process keeps taking it)")
+    # Written whole to a file of our own, then hard-linked into place: link() fails when the
+    # lock exists, so no process ever reads a lock that is still empty.
+    mine = path.with_name(f"{path.name}.{me['pid']}.tmp")
+    try:
+        mine.write_text(json.dumps(me))
+    except OSError as err:
+        raise error(f"{path}: cannot write the run directory's lock beside it ({err})") from None
+    try:
+        for _ in range(3):
+            try:
+                os.link(mine, path)
+                break
+            except FileExistsError:
+                current = _holder(path)
+                if current is not None and _alive(current):
+                    raise error(_refusal(Path(run_dir), path, current)) from None
+                path.unlink(missing_ok=True)  # stale: its process is gone, or the file is unreadable
+            except OSError as err:  # a file system without hard links, say
+                raise error(f"{path}: cannot take the run directory's lock ({err})") from None
+        else:
+            raise error(f"{path}: could not take the lock of {run_dir} (another process keeps taking it)")
+    finally:
+        mine.unlink(missing_ok=True)
     try:
         yield path
     finally:

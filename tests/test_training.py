@@ -439,3 +439,31 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path):
     shutil.rmtree(copy / "checkpoints" / "300")
     train(None, copy, resume=True, **quiet)
     assert not lock.exists() and os.path.isfile(copy / "summary.json")
+
+
+def test_the_run_lock_admits_one_of_many_processes_at_once(tmp_path):
+    # Six processes ask for one run directory's lock at the same moment and hold it for a
+    # second: exactly one may get it, and it is gone once that one is done.
+    import subprocess
+    import sys
+    import time
+
+    from sacla_jax.run_lock import lock_path
+
+    script = (
+        "import sys, time\n"
+        "from sacla_jax.run_lock import hold\n"
+        "time.sleep(max(0.0, float(sys.argv[2]) - time.time()))\n"
+        "try:\n"
+        "    with hold(sys.argv[1], RuntimeError):\n"
+        "        print('got', flush=True); time.sleep(1.5)\n"
+        "except RuntimeError as err:\n"
+        "    print('refused', err)\n"
+    )
+    start = str(time.time() + 2.0)  # all of them past their imports by then
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "run"), start], stdout=subprocess.PIPE,
+                              text=True) for _ in range(6)]
+    outs = [p.communicate(timeout=60)[0] for p in procs]
+    assert sorted(o.split()[0] for o in outs) == ["got"] + ["refused"] * 5, outs
+    assert all("being trained by process" in o for o in outs if o.startswith("refused"))
+    assert not lock_path(tmp_path / "run").exists() and list(tmp_path.iterdir()) == []

@@ -14,7 +14,7 @@ RUN ?= runs/paper-$(ENV)
 TRAIN_ARGS := $(if $(STEPS),--steps $(STEPS)) $(if $(SEEDS),--seeds $(SEEDS)) \
               $(if $(METHODS),--methods $(METHODS)) $(if $(OUT),--out $(OUT))
 
-.PHONY: install test test-slow lint bench train evaluate figures paper clean
+.PHONY: install test test-slow lint bench train evaluate figures paper part part-stop clean
 
 install: $(STAMP)
 
@@ -55,6 +55,14 @@ figures: $(STAMP)
 
 paper: $(STAMP)
 	$(PY) -m experiments.paper --env $(ENV) $(ARGS)
+
+# The grid a part at a time (experiments/parts.py): `make part ENV=fetch_reach` trains,
+# resumes, or evaluates and archives the next part, detached; `make part-stop` checkpoints it.
+part: $(STAMP)
+	$(PY) -m experiments.parts next --start --env $(ENV)
+
+part-stop: $(STAMP)
+	$(PY) -m experiments.parts stop --env $(ENV)
 
 clean:
 	rm -rf $(VENV) *.egg-info

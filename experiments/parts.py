@@ -187,13 +187,15 @@ def _check_like_archived(run: Path, roa: dict, part: Part, archive: Path) -> Non
     from sacla_jax.config import ConfigError
     from sacla_jax.merge import ROA_OWN
 
-    for other in sorted((archive / part.config.env).glob("*/roa.json")):
-        theirs = read_json(other, ConfigError, "archive: ")
-        for name in sorted((set(roa) | set(theirs)) - set(ROA_OWN)):
-            if roa.get(name) != theirs.get(name):
-                raise ConfigError(f"roa.json {name}: {run} has {roa.get(name)!r}, the archived {other.parent} "
-                                  f"{theirs.get(name)!r}; evaluate every part with the same settings")
+    # one archived part is enough: each was checked against the ones before it
+    other = next(iter(sorted((archive / part.config.env).glob("*/roa.json"))), None)
+    if other is None:
         return
+    theirs = read_json(other, ConfigError, "archive: ")
+    for name in sorted((set(roa) | set(theirs)) - set(ROA_OWN)):
+        if roa.get(name) != theirs.get(name):
+            raise ConfigError(f"roa.json {name}: {run} has {roa.get(name)!r}, the archived {other.parent} "
+                              f"{theirs.get(name)!r}; evaluate every part with the same settings")
 
 
 def complete_seeds(parts: list[Part], archive: Path = ARCHIVE) -> list[Part]:

@@ -49,11 +49,11 @@ def holder(run_dir: Path) -> int | None:
     return found["pid"] if found is not None and _alive(found) else None
 
 
-def _refusal(run_dir: Path, path: Path, holder: dict) -> str:
-    pid, host = holder["pid"], holder.get("host")
+def _refusal(run_dir: Path, path: Path, current: dict) -> str:
+    pid, host = current["pid"], current.get("host")
     here = host == socket.gethostname()
     stop = f"`kill -INT {pid}` checkpoints and stops it" if here else f"it runs on {host}"
-    return (f"{run_dir} is being trained by process {pid} on {host} since {holder.get('started')}; "
+    return (f"{run_dir} is being trained by process {pid} on {host} since {current.get('started')}; "
             f"wait for it to end ({stop}). If that process is gone, delete {path}")
 
 

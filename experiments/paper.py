@@ -209,6 +209,17 @@ def _sublevel_note(env: str, roa: dict, config: dict) -> list[str]:
     ]
 
 
+def _failed_note(summary: dict | None) -> list[str]:
+    """A line naming the runs whose training failed (summary.json), which the tables hold as
+    trained; none when there is no summary to tell."""
+    if summary is None:
+        return []
+    failed = summary.get("failed_runs") or []
+    named = "; ".join(f"run {f['run']} ({f['method']}, seed {f['seed']}): {f['quantity']} non-finite at step "
+                      f"{f['step']}, updates stopped there" for f in failed)
+    return [f"- runs failed in training: {named or 'none'}"]
+
+
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
                  train_command: str | None = None) -> str:
     """`results` (markdown) from run_dir's roa.json, config and timing, with its figures beside it."""
@@ -230,6 +241,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         + ("; V and LV at the settled starts" if env == "fetch_reach" else "")
         + (f"; points within {roa['eq_radius']:g} of the equilibrium left out)" if "eq_radius" in roa else ")"),
         f"- paper length: {'yes' if full_length else 'NO, shortened'}",
+        *_failed_note(summary),
         "",
         *_tables(env, roa),
         "",

@@ -37,7 +37,7 @@ from experiments.paper import grid_config
 
 HERE = Path(__file__).parent
 ARCHIVE = HERE / "results" / "parts"
-RUNS = Path("runs") / "parts"
+RUNS = HERE.parent / "runs" / "parts"  # the repository's, from whichever folder it is called
 COPIED = ("config.json", "runs.json", "metrics.jsonl", "summary.json")  # and roa.json, rewritten
 # 16-d states per point and run: diagnostics (evaluate keeps them), not read by any figure
 STATE_ARRAYS = ("true_next", "true_start", "wm_mean", "wm_std")
@@ -98,30 +98,34 @@ def find_part(run: Path, parts: list[Part]) -> Part:
 
 def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, str]:
     """(state, detail): archived, archive (evaluated), evaluate (trained), running (a live
-    process holds its lock), training (resumable) or new."""
-    from sacla_jax.checkpoint import latest_step, read_json
+    process holds its train or evaluate lock), training (resumable) or new."""
+    from sacla_jax.checkpoint import latest_step, points_mismatch, read_json
     from sacla_jax.config import ConfigError
-    from sacla_jax.run_lock import holder
+    from sacla_jax.run_lock import describe_holder, holder
 
     env = part.config.env
     if (archive / env / part.name / "roa.json").is_file():
         return "archived", str(archive / env / part.name)
     run = runs / env / part.name
-    if (pid := holder(run)) is not None:  # before config.json: a new trainer compiles before writing it
+    busy = [found for role in ("train", "evaluate") if (found := holder(run, role)) is not None]
+    if busy:  # before config.json: a new trainer compiles before writing it
         if (run / "config.json").is_file():
             check_part(run, part)
-        return "running", f"{run}: process {pid} trains it (checkpoint {latest_step(run / 'checkpoints') or 0:,})"
+        return "running", (f"{run}: {', '.join(map(describe_holder, busy))} "
+                           f"(checkpoint {latest_step(run / 'checkpoints') or 0:,})")
     if not (run / "config.json").is_file():
         return "new", str(run)
     check_part(run, part)
     if (run / "summary.json").is_file():
         roa = read_json(run / "roa.json", ConfigError, "RUN: ") if (run / "roa.json").is_file() else {}
-        return ("archive" if roa.get("step") == part.config.total_steps else "evaluate"), str(run)
+        # an evaluation stopped between its two files is evaluated again, not archived
+        evaluated = roa.get("step") == part.config.total_steps and points_mismatch(run, roa) is None
+        return ("archive" if evaluated else "evaluate"), str(run)
     step = latest_step(run / "checkpoints") or 0
     return "training", f"{run} (checkpoint {step:,} of {part.config.total_steps:,})"
 
 
-def command(part: Part, what: str, runs: Path = RUNS) -> list[str]:
+def command(part: Part, what: str, runs: Path = RUNS, archive: Path = ARCHIVE) -> list[str]:
     """The command that takes `part` on from state `what`. A new part gets the flags of its
     methods and seed, and --set for every field where the grid differs from the env preset."""
     from sacla_jax.config import preset
@@ -141,25 +145,37 @@ def command(part: Part, what: str, runs: Path = RUNS) -> list[str]:
     if what == "evaluate":
         return exe + ["evaluate", run]
     if what == "archive":
-        return [sys.executable, "-m", "experiments.parts", "archive", run]
+        return [sys.executable, "-m", "experiments.parts", "archive", run, "--env", part.config.env,
+                "--archive", str(archive)]
     raise ValueError(f"{part.name} is {what}: nothing to run")
 
 
 def archive_part(run: Path, parts: list[Part], archive: Path = ARCHIVE) -> Path:
     """Copy the finished, evaluated `run`'s small files into the archive; return where."""
+    from sacla_jax.config import ConfigError
+    from sacla_jax.run_lock import hold
+
+    run = Path(run)
+    with hold(run, ConfigError, role="evaluate", what="archive"):  # no evaluation replaces the files meanwhile
+        return _archive_locked(run, parts, archive)
+
+
+def _archive_locked(run: Path, parts: list[Part], archive: Path) -> Path:
+    import io
+
     import numpy as np
 
     from sacla_jax.checkpoint import file_sha256, points_mismatch, read_json, write_json_atomic, write_npz_atomic
     from sacla_jax.config import ConfigError
 
-    run = Path(run)
     part = find_part(run, parts)
     check_part(run, part)
     for name in COPIED + ("roa.json", "roa_points.npz"):
         if not (run / name).is_file():
             raise ConfigError(f"RUN: {run} has no {name}: archive a part once it is trained and evaluated")
     roa = read_json(run / "roa.json", ConfigError, "RUN: ")
-    if why := points_mismatch(run, roa):
+    points = (run / "roa_points.npz").read_bytes()  # read once: what is checked is what is kept
+    if why := points_mismatch(run, roa, points):
         raise ConfigError(f"RUN: {why}")
     if roa.get("step") != part.config.total_steps:
         raise ConfigError(f"roa.json: {run} was evaluated at step {roa.get('step')}, not at the end "
@@ -169,7 +185,7 @@ def archive_part(run: Path, parts: list[Part], archive: Path = ARCHIVE) -> Path:
     if (dest / "roa.json").is_file():
         raise ConfigError(f"RUN: part {part.name} is archived already, in {dest}; remove that folder to replace it")
     dest.mkdir(parents=True, exist_ok=True)
-    with np.load(run / "roa_points.npz") as data:
+    with np.load(io.BytesIO(points)) as data:
         slim = {k: data[k] for k in data.files
                 if not any(k == s or k.startswith(s + "_") for s in STATE_ARRAYS)}
     write_npz_atomic(dest / "roa_points.npz", slim)
@@ -196,6 +212,14 @@ def _check_like_archived(run: Path, roa: dict, part: Part, archive: Path) -> Non
         if roa.get(name) != theirs.get(name):
             raise ConfigError(f"roa.json {name}: {run} has {roa.get(name)!r}, the archived {other.parent} "
                               f"{theirs.get(name)!r}; evaluate every part with the same settings")
+
+
+def failed_runs(run: Path) -> list[dict]:
+    """summary.json's failed runs (a non-finite quantity in training) of `run`."""
+    from sacla_jax.checkpoint import read_json
+    from sacla_jax.config import ConfigError
+
+    return read_json(Path(run) / "summary.json", ConfigError, "RUN: ").get("failed_runs") or []
 
 
 def complete_seeds(parts: list[Part], archive: Path = ARCHIVE) -> list[Part]:
@@ -236,9 +260,10 @@ def _next(args, parts: list[Part]) -> None:
     print(f"part {part.name} ({', '.join(part.methods)}, seed {part.seed}) is {what}: {detail}")
     if what == "running":
         return  # one part at a time: two would share the same cores
-    argv = command(part, what, args.runs)
+    argv = command(part, what, args.runs, args.archive)
     if what == "evaluate":  # and archive it once evaluated
-        argv = ["bash", "-c", f"{shlex.join(argv)} && {shlex.join(command(part, 'archive', args.runs))}"]
+        then = command(part, "archive", args.runs, args.archive)
+        argv = ["bash", "-c", f"{shlex.join(argv)} && {shlex.join(then)}"]
     print(shlex.join(argv))
     if args.start:
         log = args.runs / args.env / f"{part.name}.log"
@@ -253,13 +278,26 @@ def _stop(args, parts: list[Part]) -> None:
 
     stopped = 0
     for part in parts:
-        if (pid := holder(args.runs / args.env / part.name)) is not None:
+        # the pid of a process that holds the lock now: never a stale file's recycled pid
+        if not (pid := (holder(args.runs / args.env / part.name) or {}).get("pid")):
+            continue
+        try:
             os.kill(pid, signal.SIGINT)
-            stopped += 1
-            print(f"part {part.name}: sent SIGINT to process {pid}; it checkpoints and exits "
-                  f"(about one log interval), `next --start` resumes it")
+        except ProcessLookupError:
+            continue  # it ended between the two calls
+        stopped += 1
+        print(f"part {part.name}: sent SIGINT to process {pid}; it checkpoints and exits "
+              f"(about one log interval), `next --start` resumes it")
     if not stopped:
         print("no part is being trained")
+
+
+def _archive(args, parts: list[Part]) -> None:
+    print(f"archived into {archive_part(args.path, parts, args.archive)}")
+    for run in failed_runs(args.path):  # a result, kept as trained: the report lists it too
+        print(f"warning: run {run['run']} ({run['method']}, seed {run['seed']}) failed in training: "
+              f"{run['quantity']} became non-finite at step {run['step']}, its updates stopped there; "
+              "it stays in the grid as trained", file=sys.stderr)
 
 
 def _merge(args, parts: list[Part]) -> None:
@@ -292,10 +330,7 @@ def main(argv=None) -> int:
         parser.error("archive needs the part's run directory" if args.what == "archive" else "merge needs OUT")
     parts = paper_parts(args.env)
     try:
-        if args.what == "archive":
-            print(f"archived into {archive_part(args.path, parts, args.archive)}")
-        else:
-            {"status": _status, "next": _next, "stop": _stop, "merge": _merge}[args.what](args, parts)
+        {"status": _status, "next": _next, "stop": _stop, "archive": _archive, "merge": _merge}[args.what](args, parts)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

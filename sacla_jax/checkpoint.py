@@ -157,7 +157,7 @@ def write_text_atomic(path: Path, text: str) -> None:
     """Write text through a temporary file and a rename: never a half-written file. The
     file is synced before the rename, so a power loss leaves the old file or the new one."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # the process's own: writers never share one
     with tmp.open("w") as fh:
         fh.write(text)
         fh.flush()
@@ -207,15 +207,20 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def points_mismatch(run_dir: Path, roa: dict) -> str | None:
+def points_mismatch(run_dir: Path, roa: dict, points: bytes | None = None) -> str | None:
     """Why roa.json and roa_points.npz of `run_dir` are not one evaluation's, or None.
+    `points`: the npz's bytes, when the caller has read them (and keeps what was checked).
 
     evaluate writes the npz, then roa.json naming the npz by its digest: a process killed
     between the two renames leaves a new npz beside an old roa.json, and this says so.
     roa.json files written before the digest existed are taken as they are."""
+    import hashlib
+
     want = roa.get("points_sha256")
     npz = Path(run_dir) / "roa_points.npz"
-    if want is None or not npz.is_file() or file_sha256(npz) == want:
+    if points is None and npz.is_file():
+        points = npz.read_bytes()
+    if want is None or points is None or hashlib.sha256(points).hexdigest() == want:
         return None
     return (f"{npz} is not the one {Path(run_dir) / 'roa.json'} was written with (an evaluation "
             f"stopped between the two files?); run `sacla-jax evaluate {run_dir}` again")
@@ -226,7 +231,8 @@ def write_npz_atomic(path: Path, arrays: dict) -> None:
     import numpy as np
 
     path = Path(path)
-    tmp = path.with_name(path.name.removesuffix(".npz") + ".tmp.npz")  # savez appends .npz otherwise
+    # the process's own temporary file; savez appends .npz to a name without it
+    tmp = path.with_name(f"{path.name.removesuffix('.npz')}.{os.getpid()}.tmp.npz")
     np.savez_compressed(tmp, **arrays)
     with tmp.open("rb") as fh:
         os.fsync(fh.fileno())

@@ -319,7 +319,20 @@ def evaluate_run(
     surface: bool = True,
     log=print,
 ) -> dict:
-    """Evaluate every run of `run_dir`; write roa.json and roa_points.npz; return roa.json."""
+    """Evaluate every run of `run_dir`; write roa.json and roa_points.npz; return roa.json.
+    One evaluation of a directory at a time (its evaluate lock, run_lock); training may go on."""
+    from sacla_jax.run import RunDirError
+    from sacla_jax.run_lock import hold
+
+    settings = dict(points_per_axis=points_per_axis, box=box, estimators=estimators, checkpoint=checkpoint,
+                    num_samples=num_samples, seed=seed, eq_radius=eq_radius, surface_samples=surface_samples,
+                    surface_steps=surface_steps, surface=surface, log=log)
+    with hold(run_dir, RunDirError, role="evaluate"):
+        return _evaluate_run_locked(Path(run_dir), **settings)
+
+
+def _evaluate_run_locked(run_dir: Path, points_per_axis, box, estimators, checkpoint, num_samples, seed,
+                         eq_radius, surface_samples, surface_steps, surface, log) -> dict:
     import jax
 
     from sacla_jax import roa
@@ -327,7 +340,6 @@ def evaluate_run(
     from sacla_jax.export import load_run_params
     from sacla_jax.run import enable_compile_cache
 
-    run_dir = Path(run_dir)
     enable_compile_cache()
     config, trainer, params, step = load_run_params(run_dir, checkpoint)
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)

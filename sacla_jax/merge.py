@@ -38,6 +38,7 @@ from sacla_jax.checkpoint import (
 )
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.evaluate_cli import npz_kind, summarize, summary_keys
+from sacla_jax.run_lock import hold
 
 MERGED_FROM = "merged_from.json"
 OPTIONAL = ("metrics.jsonl", "roa.json", "roa_points.npz")
@@ -325,6 +326,9 @@ def _check_paths(out: Path, inputs: list[Path], overwrite: bool) -> None:
             raise ConfigError(f"OUT: {out} is not empty and holds no run (no config.json); choose another OUT")
         if any(out.iterdir()) and not overwrite:
             raise ConfigError(f"OUT: {out} exists and is not empty; use --overwrite to replace it, or another OUT")
+        if any(out.iterdir()) and not (out / MERGED_FROM).is_file():  # its checkpoints exist nowhere else
+            raise ConfigError(f"OUT: {out} is a trained run directory, not an earlier merge's (no {MERGED_FROM}); "
+                              "--overwrite replaces only those: choose another OUT")
 
 
 def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
@@ -364,6 +368,14 @@ def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
     }
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    with hold(out, ConfigError, what="merge"):  # no trainer, and no other merge, on OUT meanwhile
+        _check_paths(out, inputs, overwrite)  # again, now that nothing else can change OUT
+        _write_merged(out, files)
+    return {"out": out, "runs": files["runs.json"], "files": list(files), "parts": files[MERGED_FROM]["inputs"]}
+
+
+def _write_merged(out: Path, files: dict) -> None:
+    """`files` (name -> content) into a folder beside `out`, renamed into place when complete."""
     tmp = out.with_name(f"{out.name}.tmp-{secrets.token_hex(4)}")
     tmp.mkdir()
     try:
@@ -381,7 +393,6 @@ def merge_dirs(out: Path, inputs: list[Path], overwrite: bool = False) -> dict:
         _install(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # gone already unless a write failed
-    return {"out": out, "runs": files["runs.json"], "files": list(files), "parts": files[MERGED_FROM]["inputs"]}
 
 
 def _install(tmp: Path, out: Path) -> None:

@@ -1,94 +1,132 @@
-"""One training process per run directory: a lock file beside it names the process.
+"""One process at a time per run directory and role: a lock file beside it names the process.
 
 Two `sacla-jax train` processes on one run directory (a `--resume` started twice, by hand or
 by a script that outlives a session) would interleave metrics rows, checkpoints and
-segments. The lock lives beside the directory (`.RUN.lock`), not in it, so it also guards a
-directory that `--overwrite` deletes and one that does not exist yet. A lock whose process
-is gone (killed, or the machine restarted) is stale and is taken over.
+segments: training holds `.RUN.lock`. Two evaluations would write roa.json and
+roa_points.npz over each other, and an archive copying them could take one of each:
+`evaluate` and the parts archive hold `.RUN.evaluate.lock`. The roles do not exclude each
+other, so a checkpoint can be evaluated while training goes on. The locks live beside the
+directory, not in it, so they also guard a directory that `--overwrite` deletes and one
+that does not exist yet.
+
+The lock is the kernel's (flock) on that file, so it goes with its process however that
+ends: a lock file that nobody holds is stale whatever it says, and no pid is ever tested
+for being alive (pids wrap and are reused; a thread's id passes `kill -0` too). The file's
+content (pid, host, start, what) only names the holder in messages.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import socket
 import time
 from pathlib import Path
 
+TRIES = 20  # LOCK_NB attempts, 25 ms apart: a `holder()` probe holds the lock for microseconds
+PAUSE_S = 0.025
 
-def lock_path(run_dir: Path) -> Path:
+
+ROLES = {"train": ".lock", "evaluate": ".evaluate.lock"}
+
+
+def lock_path(run_dir: Path, role: str = "train") -> Path:
     run_dir = Path(run_dir).resolve()  # one lock however the directory is named (symlinks, ..)
-    return run_dir.parent / f".{run_dir.name}.lock"
+    return run_dir.parent / f".{run_dir.name}{ROLES[role]}"
 
 
-def _holder(path: Path) -> dict | None:
-    """The lock's content, or None when it is missing or unreadable."""
+def _content(path: Path) -> dict:
+    """What the lock file says about its holder; {} when it is missing, empty or unreadable."""
     try:
-        holder = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return holder if isinstance(holder, dict) and isinstance(holder.get("pid"), int) else None
+        found = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return found if isinstance(found, dict) and isinstance(found.get("pid"), int) else {}
 
 
-def _alive(holder: dict) -> bool:
-    if holder.get("host") != socket.gethostname():
-        return True  # another machine's process: nothing here can tell, so it is not taken over
+def _held_by_other(path: Path) -> bool:
+    """Whether some process holds the lock of `path` now (a shared probe, released at once)."""
     try:
-        os.kill(holder["pid"], 0)
-    except ProcessLookupError:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
         return False
-    except PermissionError:
-        return True  # exists, another user's
-    return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing releases the probe's own lock
+    return False
 
 
-def holder(run_dir: Path) -> int | None:
-    """The pid of the live process that holds the lock of `run_dir`, or None."""
-    found = _holder(lock_path(run_dir))
-    return found["pid"] if found is not None and _alive(found) else None
+def holder(run_dir: Path, role: str = "train") -> dict | None:
+    """The lock file's content ({"pid", "host", "started", "what"}) while a process holds the
+    `role` lock of `run_dir`, else None. The pid is missing for the microseconds between
+    taking the lock and writing the file."""
+    path = lock_path(run_dir, role)
+    if not _held_by_other(path):
+        return None
+    for _ in range(TRIES):  # the holder writes its content just after taking the lock
+        if found := _content(path):
+            return found
+        time.sleep(PAUSE_S)
+    return {}
 
 
-def _refusal(run_dir: Path, path: Path, current: dict) -> str:
-    pid, host = current["pid"], current.get("host")
-    here = host == socket.gethostname()
-    stop = f"`kill -INT {pid}` checkpoints and stops it" if here else f"it runs on {host}"
-    return (f"{run_dir} is being trained by process {pid} on {host} since {current.get('started')}; "
-            f"wait for it to end ({stop}). If that process is gone, delete {path}")
+def describe_holder(found: dict) -> str:
+    """'process 123 (train, since 2026-12-18T10:41:00Z)' for messages."""
+    if not found:
+        return "a process (which has not written its pid yet)"
+    return f"process {found['pid']} ({found.get('what', 'train')}, since {found.get('started')})"
+
+
+def _refusal(run_dir: Path, path: Path, found: dict) -> str:
+    stop = f"; `kill -INT {found['pid']}` checkpoints and stops it" if found.get("what") == "train" else ""
+    return f"{run_dir} is in use by {describe_holder(found)}: wait for it to end{stop} (its lock: {path})"
+
+
+def _take(path: Path) -> int | None:
+    """An fd holding the exclusive lock on `path`, or None when another process holds it."""
+    for _ in range(TRIES):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            time.sleep(PAUSE_S)  # perhaps only a holder() probe: ask again before refusing
+            continue
+        # The file we locked may have been unlinked by its last holder after we opened it;
+        # a lock on that orphan guards nothing, so try again on the one at `path`.
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)
+    return None
 
 
 @contextlib.contextmanager
-def hold(run_dir: Path, error: type[Exception]):
-    """Hold the lock of `run_dir` for the `with` block; raise `error` if a live process holds it."""
-    path = lock_path(run_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    me = {"pid": os.getpid(), "host": socket.gethostname(),
-          "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    # Written whole to a file of our own, then hard-linked into place: link() fails when the
-    # lock exists, so no process ever reads a lock that is still empty.
-    mine = path.with_name(f"{path.name}.{me['pid']}.tmp")
+def hold(run_dir: Path, error: type[Exception], role: str = "train", what: str | None = None):
+    """Hold the `role` lock of `run_dir` for the `with` block; raise `error` if another process
+    holds it. `what` (default: the role) names this process's job in others' messages."""
+    path = lock_path(run_dir, role)
     try:
-        mine.write_text(json.dumps(me))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = _take(path)
     except OSError as err:
-        raise error(f"{path}: cannot write the run directory's lock beside it ({err})") from None
+        raise error(f"{path}: cannot take the run directory's lock ({err})") from None
+    if fd is None:
+        raise error(_refusal(Path(run_dir), path, holder(run_dir, role) or {}))
     try:
-        for _ in range(3):
-            try:
-                os.link(mine, path)
-                break
-            except FileExistsError:
-                current = _holder(path)
-                if current is not None and _alive(current):
-                    raise error(_refusal(Path(run_dir), path, current)) from None
-                path.unlink(missing_ok=True)  # stale: its process is gone, or the file is unreadable
-            except OSError as err:  # a file system without hard links, say
-                raise error(f"{path}: cannot take the run directory's lock ({err})") from None
-        else:
-            raise error(f"{path}: could not take the lock of {run_dir} (another process keeps taking it)")
-    finally:
-        mine.unlink(missing_ok=True)
-    try:
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "what": what or role,
+              "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        os.ftruncate(fd, 0)  # a stale holder's content goes
+        os.pwrite(fd, json.dumps(me).encode(), 0)
         yield path
     finally:
-        if _holder(path) == me:  # never remove a lock some other process took over
-            path.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)  # while still held: a later process makes a new file
+        os.close(fd)

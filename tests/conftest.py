@@ -50,3 +50,31 @@ def tiny_run(tmp_path_factory):
     config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
     train(config, out, progress=False, log=lambda *a: None)
     return out
+
+
+@pytest.fixture
+def lock_holder():
+    """lock_holder(run_dir, role="train") -> a live process (Popen) that holds that run_lock
+    until killed: what another trainer, evaluate or `parts` sees while one runs. Killed at
+    the test's end."""
+    import subprocess
+    import sys
+
+    script = ("import sys, time\n"
+              "from sacla_jax.run_lock import hold\n"
+              "with hold(sys.argv[1], RuntimeError, role=sys.argv[2]):\n"
+              "    print('held', flush=True)\n"
+              "    time.sleep(120)\n")
+    procs = []
+
+    def start(run_dir, role="train"):
+        proc = subprocess.Popen([sys.executable, "-c", script, str(run_dir), role], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        procs.append(proc)
+        assert proc.stdout.readline() == "held\n", proc.stderr.read()
+        return proc
+
+    yield start
+    for proc in procs:
+        proc.kill()
+        proc.wait()

@@ -161,3 +161,22 @@ def test_corrupt_run_file_is_named(command, name, message, capsys, tmp_path):
     err = capsys.readouterr().err
     assert re.search(message, err), err
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before, "nothing may change"
+
+
+def test_evaluate_refuses_a_run_directory_another_evaluation_holds(tmp_path, capsys, lock_holder):
+    # two evaluations would write roa.json and roa_points.npz over each other; a trainer
+    # on the directory does not stop one (a checkpoint can be evaluated while training goes on)
+    from tests.test_merge import fake_run
+
+    run = fake_run(tmp_path / "run", evaluated=False)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    other = lock_holder(run, "evaluate")
+    assert main(["evaluate", str(run)]) == 2
+    assert f"run is in use by process {other.pid} (evaluate, since " in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    other.kill()
+    other.wait()
+    lock_holder(run)  # a trainer: evaluate goes on to load the run (this fake has no checkpoint)
+    assert main(["evaluate", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "in use" not in err and "checkpoint" in err

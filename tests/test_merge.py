@@ -661,3 +661,36 @@ def test_paper_report_only_takes_the_env_of_the_run(tmp_path, capsys):
         main(["--report-only", str(tmp_path / "nothing")])
     assert "not a run directory" in capsys.readouterr().err
     assert not (tmp_path / "r.md").exists()
+
+
+def test_overwrite_never_replaces_a_trained_run_nor_one_in_use(tmp_path, lock_holder):
+    # --overwrite replaces an earlier merge only: a trained run's checkpoints exist nowhere
+    # else, and a directory a trainer holds is refused, empty or not
+    a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False, metrics=False)
+    b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False, metrics=False)
+    trained = fake_run(tmp_path / "trained", METHODS[:2], evaluated=False, metrics=False)
+    (trained / "checkpoints" / "200").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="OUT: .*trained is a trained run directory, not an earlier merge's"):
+        merge_dirs(trained, [a, b], overwrite=True)
+    assert (trained / "checkpoints" / "200").is_dir()
+    out = tmp_path / "out"
+    merge_dirs(out, [a, b])
+    merge_dirs(out, [b, a], overwrite=True)  # an earlier merge: replaced
+    trainer = lock_holder(tmp_path / "new")
+    with pytest.raises(ConfigError, match=f"new is in use by process {trainer.pid} \\(train"):
+        merge_dirs(tmp_path / "new", [a, b])
+    assert not (tmp_path / "new").exists()
+
+
+def test_paper_report_names_the_runs_that_failed_in_training(tmp_path):
+    from experiments.paper import write_report
+
+    run = fake_run(tmp_path / "grid")
+    report = lambda: write_report("pendulum", run, tmp_path / "r.md", "cmd", "cpu")
+    assert "- runs failed in training: none" in report()
+    summary = json.loads((run / "summary.json").read_text())
+    failed = {"run": 3, "method": "polyc:0.5", "seed": 1, "step": 150, "quantity": "nlf_loss"}
+    (run / "summary.json").write_text(json.dumps({**summary, "failed_runs": [failed]}))
+    assert "- runs failed in training: run 3 (polyc:0.5, seed 1): nlf_loss non-finite at step 150" in report()
+    (run / "summary.json").unlink()
+    assert "runs failed in training" not in report()  # nothing to tell from

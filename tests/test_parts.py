@@ -3,9 +3,10 @@
 Fake run directories in the real layout (tests.test_merge.fake_run): no training, no compile."""
 
 import json
+import os
+import shlex
 import shutil
 import socket
-import subprocess
 
 import numpy as np
 import pytest
@@ -90,32 +91,38 @@ def test_parts_archived_and_merged_equal_the_one_program_directory(tmp_path, cap
     assert_same_dirs(tmp_path / "merged", original)  # the state arrays aside, which no figure reads
 
 
-def test_state_follows_a_part_from_new_to_archived(tmp_path):
+def test_state_follows_a_part_from_new_to_archived(tmp_path, lock_holder):
+    from sacla_jax.run_lock import hold, lock_path
+
     runs, archive = tmp_path / "runs", tmp_path / "archive"
     part = P.plan(GRID)[1]
     assert P.state(part, runs, archive)[0] == "new"
-    from sacla_jax.run_lock import hold
-
     with hold(runs / "pendulum" / part.name, RuntimeError):  # a trainer that is still compiling
         assert P.state(part, runs, archive)[0] == "running"
     run = part_run(runs, part)
     (run / "summary.json").rename(tmp_path / "summary.json")
     assert P.state(part, runs, archive)[0] == "training"
     assert P.command(part, "training", runs)[3:] == ["train", "--resume", str(run), "--no-progress"]
-    from sacla_jax.run_lock import lock_path
-
-    sleeper = subprocess.Popen(["sleep", "60"])
-    try:
-        lock_path(run).write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname()}))
-        what, detail = P.state(part, runs, archive)
-        assert what == "running" and f"process {sleeper.pid}" in detail
-    finally:
-        sleeper.kill()
-        sleeper.wait()
-    assert P.state(part, runs, archive)[0] == "training"  # its trainer is gone
+    trainer = lock_holder(run)
+    what, detail = P.state(part, runs, archive)
+    assert what == "running" and f"process {trainer.pid} (train, since " in detail
+    trainer.kill()
+    trainer.wait()
+    # its lock file stays, naming it; and a reused pid (this process's) in a lock nobody holds
+    assert json.loads(lock_path(run).read_text())["pid"] == trainer.pid
+    assert P.state(part, runs, archive)[0] == "training"
+    lock_path(run).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+    assert P.state(part, runs, archive)[0] == "training"
     (tmp_path / "summary.json").rename(run / "summary.json")
     assert P.state(part, runs, archive)[0] == "archive"  # evaluated at its last step
+    evaluation = lock_holder(run, "evaluate")  # an evaluation (or archive) in progress
+    what, detail = P.state(part, runs, archive)
+    assert what == "running" and f"process {evaluation.pid} (evaluate, since " in detail
+    evaluation.kill()
+    evaluation.wait()
     roa = json.loads((run / "roa.json").read_text())
+    (run / "roa.json").write_text(json.dumps({**roa, "points_sha256": "0" * 64}))
+    assert P.state(part, runs, archive)[0] == "evaluate"  # stopped between its npz and roa.json
     (run / "roa.json").write_text(json.dumps({**roa, "step": 200}))
     assert P.state(part, runs, archive)[0] == "evaluate"
 
@@ -169,20 +176,74 @@ def test_cli_next_names_the_part_and_its_command(tmp_path, capsys):
     assert "config.json" in capsys.readouterr().err
 
 
-def test_cli_stop_interrupts_the_trainer_that_holds_a_parts_lock(tmp_path, capsys):
+def test_cli_stop_interrupts_the_trainer_that_holds_a_parts_lock(tmp_path, capsys, lock_holder):
     from sacla_jax.run_lock import lock_path
 
     runs = tmp_path / "runs"
     args = ["--env", "fetch_reach", "--runs", str(runs), "--archive", str(tmp_path / "archive")]
     assert P.main(["stop", *args]) == 0 and "no part is being trained" in capsys.readouterr().out
     (runs / "fetch_reach").mkdir(parents=True)
-    sleeper = subprocess.Popen(["sleep", "60"])
-    try:
-        held = {"pid": sleeper.pid, "host": socket.gethostname()}
-        lock_path(runs / "fetch_reach" / "b0").write_text(json.dumps(held))
-        assert P.main(["stop", *args]) == 0
-        assert f"part b0: sent SIGINT to process {sleeper.pid}" in capsys.readouterr().out
-        assert sleeper.wait(timeout=10) == -2  # SIGINT, which the trainer turns into checkpoint-and-exit
-    finally:
-        sleeper.kill()
-        sleeper.wait()
+    # a lock file that nobody holds names a live process (pids are reused): not signalled
+    lock_path(runs / "fetch_reach" / "a1").write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
+    evaluation = lock_holder(runs / "fetch_reach" / "a0", "evaluate")  # no trainer: left alone
+    trainer = lock_holder(runs / "fetch_reach" / "b0")
+    assert P.main(["stop", *args]) == 0
+    out = capsys.readouterr().out
+    assert f"part b0: sent SIGINT to process {trainer.pid}" in out and out.count("sent SIGINT") == 1
+    assert trainer.wait(timeout=10) == -2  # SIGINT, which the trainer turns into checkpoint-and-exit
+    assert evaluation.poll() is None
+
+
+
+
+def test_next_chains_evaluate_and_archive_with_the_grids_folders(tmp_path, capsys, lock_holder):
+    import argparse
+
+    runs, archive = tmp_path / "runs", tmp_path / "my archive"
+    plan = P.plan(GRID)
+    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, start=False)
+    run = part_run(runs, plan[0])
+    (run / "roa.json").unlink()
+    P._next(args, plan)
+    out = capsys.readouterr().out
+    assert "part a0 (sac, sacla:0.5, seed 0) is evaluate" in out
+    # the archive step names this grid's env and archive, not the defaults
+    bash, flag, chain = shlex.split(out.splitlines()[-1])
+    assert (bash, flag) == ("bash", "-c")
+    then = shlex.split(chain)
+    then = then[then.index("&&") + 1:]
+    assert then[1:] == ["-m", "experiments.parts", "archive", str(run), "--env", "pendulum", "--archive", str(archive)]
+    evaluation = lock_holder(run, "evaluate")  # the chain is running: nothing is started twice
+    P._next(args, plan)
+    out = capsys.readouterr().out
+    assert f"is running: {run}: process {evaluation.pid} (evaluate" in out and "bash" not in out
+
+
+def test_archive_waits_for_an_evaluation_and_keeps_the_npz_it_checked(tmp_path, capsys, lock_holder):
+    import argparse
+
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    plan = P.plan(GRID)
+    run = part_run(runs, plan[0])
+    roa = json.loads((run / "roa.json").read_text())
+    evaluation = lock_holder(run, "evaluate")
+    with pytest.raises(ConfigError, match=f"in use by process {evaluation.pid} \\(evaluate"):
+        P.archive_part(run, plan, archive)
+    evaluation.kill()
+    evaluation.wait()
+    (run / "roa.json").write_text(json.dumps({**roa, "points_sha256": "0" * 64}))
+    with pytest.raises(ConfigError, match="roa_points.npz is not the one .*roa.json was written with"):
+        P.archive_part(run, plan, archive)
+    assert not archive.exists()
+    # a run that failed in training is archived as trained, with a warning that names it
+    from sacla_jax.checkpoint import file_sha256
+
+    (run / "roa.json").write_text(json.dumps({**roa, "points_sha256": file_sha256(run / "roa_points.npz")}))
+    summary = json.loads((run / "summary.json").read_text())
+    failed = {"run": 1, "method": "sacla:0.5", "seed": 0, "step": 123, "quantity": "critic_loss"}
+    (run / "summary.json").write_text(json.dumps({**summary, "failed_runs": [failed]}))
+    P._archive(argparse.Namespace(path=run, archive=archive), plan)
+    captured = capsys.readouterr()
+    assert "archived into" in captured.out and (archive / "pendulum" / "a0" / "roa.json").is_file()
+    assert "run 1 (sacla:0.5, seed 0) failed in training: critic_loss became non-finite at step 123" in captured.err
+    assert not list(tmp_path.glob("runs/pendulum/.*lock"))  # released

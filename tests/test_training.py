@@ -403,12 +403,13 @@ def test_a_non_finite_observation_flags_the_run_at_its_step(pendulum):
     assert HEALTH_QUANTITIES[int(health.quantity[0])] == "observation"
 
 
-def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path):
-    # A second `train --resume` while a live process holds the lock must change nothing; a
-    # lock left by a process that is gone (SIGKILL, a restarted machine) is taken over.
+def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path, lock_holder):
+    # A second `train --resume` while a live process holds the lock must change nothing. A
+    # lock file nobody holds is stale whatever it says: left by a process that was killed
+    # (SIGKILL, a restarted machine), cut short, or naming a live pid (pids are reused).
     import os
+    import signal
     import socket
-    import subprocess
 
     from sacla_jax.run import RunDirError
     from sacla_jax.run_lock import lock_path
@@ -419,31 +420,31 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path):
     (copy / "summary.json").unlink()
     lock = lock_path(copy)
     assert lock == tmp_path.resolve() / ".copy.lock"
-    sleeper = subprocess.Popen(["sleep", "60"])
-    try:
-        lock.write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname(), "started": "then"}))
-        before = {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()}
-        with pytest.raises(RunDirError, match=f"being trained by process {sleeper.pid} .*kill -INT {sleeper.pid}"):
-            train(None, copy, resume=True, **quiet)
-        assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
-        assert latest_step(copy / "checkpoints") == 150 and lock.is_file()  # not ours to remove
-    finally:
-        sleeper.kill()
-        sleeper.wait()
-    train(None, copy, resume=True, **quiet)  # the sleeper is gone: its lock is stale
+    other = lock_holder(copy)
+    before = {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()}
+    with pytest.raises(RunDirError, match=rf"in use by process {other.pid} \(train, since .*kill -INT {other.pid}"):
+        train(None, copy, resume=True, **quiet)
+    assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
+    assert latest_step(copy / "checkpoints") == 150
+    other.send_signal(signal.SIGKILL)  # no clean-up: its lock file stays, naming it
+    other.wait()
+    assert json.loads(lock.read_text())["pid"] == other.pid
+    train(None, copy, resume=True, **quiet)  # its lock is stale
     assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
     assert not lock.exists()  # released at the end
-    # a lock cut short while being written holds no pid: stale as well
-    lock.write_text('{"pid": ')
-    (copy / "summary.json").unlink()
-    shutil.rmtree(copy / "checkpoints" / "300")
-    train(None, copy, resume=True, **quiet)
-    assert not lock.exists() and os.path.isfile(copy / "summary.json")
+    for stale in ('{"pid": ', json.dumps({"pid": os.getpid(), "host": socket.gethostname()})):
+        lock.write_text(stale)  # cut short while written; a live (reused) pid that holds nothing
+        (copy / "summary.json").unlink()
+        shutil.rmtree(copy / "checkpoints" / "300")
+        train(None, copy, resume=True, **quiet)
+        assert not lock.exists() and os.path.isfile(copy / "summary.json")
 
 
-def test_the_run_lock_admits_one_of_many_processes_at_once(tmp_path):
+@pytest.mark.parametrize("left", [None, "stale"])
+def test_the_run_lock_admits_one_of_many_processes_at_once(tmp_path, left):
     # Six processes ask for one run directory's lock at the same moment and hold it for a
-    # second: exactly one may get it, and it is gone once that one is done.
+    # second: exactly one may get it, and it is gone once that one is done. Also when they
+    # find a stale lock file, which each could otherwise take over from the others.
     import subprocess
     import sys
     import time
@@ -460,10 +461,12 @@ def test_the_run_lock_admits_one_of_many_processes_at_once(tmp_path):
         "except RuntimeError as err:\n"
         "    print('refused', err)\n"
     )
+    if left:
+        lock_path(tmp_path / "run").write_text(json.dumps({"pid": 2**22 + 1, "host": "here"}))
     start = str(time.time() + 2.0)  # all of them past their imports by then
     procs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path / "run"), start], stdout=subprocess.PIPE,
                               text=True) for _ in range(6)]
     outs = [p.communicate(timeout=60)[0] for p in procs]
     assert sorted(o.split()[0] for o in outs) == ["got"] + ["refused"] * 5, outs
-    assert all("being trained by process" in o for o in outs if o.startswith("refused"))
+    assert all("in use by process" in o for o in outs if o.startswith("refused"))
     assert not lock_path(tmp_path / "run").exists() and list(tmp_path.iterdir()) == []

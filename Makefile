@@ -56,10 +56,11 @@ figures: $(STAMP)
 paper: $(STAMP)
 	$(PY) -m experiments.paper --env $(ENV) $(ARGS)
 
-# The grid a part at a time (experiments/parts.py): `make part ENV=fetch_reach` trains,
-# resumes, or evaluates and archives the next part, detached; `make part-stop` checkpoints it.
+# The grid a part at a time (experiments/parts.py): `make part ENV=fetch_reach` starts,
+# detached, the chain that trains (or resumes), evaluates and archives each part left, one
+# after another; `make part-stop` stops it: the trainer checkpoints, nothing more starts.
 part: $(STAMP)
-	$(PY) -m experiments.parts next --start --env $(ENV)
+	$(PY) -m experiments.parts next --start --chain --env $(ENV)
 
 part-stop: $(STAMP)
 	$(PY) -m experiments.parts stop --env $(ENV)

@@ -8,6 +8,7 @@ parts are the very runs the one program would train, and `sacla-jax merge` joins
   python -m experiments.parts status --env fetch_reach   # every part: archived, training, new
   python -m experiments.parts next --env fetch_reach     # the command the next part needs
   python -m experiments.parts next --env fetch_reach --start  # run it detached (setsid, nice)
+  python -m experiments.parts next --env fetch_reach --start --chain  # and every part after it
   python -m experiments.parts stop --env fetch_reach     # SIGINT: the trainer checkpoints and exits
   python -m experiments.parts archive runs/parts/fetch_reach/a0
   python -m experiments.parts merge --env fetch_reach runs/fetch_reach-parts
@@ -243,6 +244,10 @@ def _start_detached(argv: list[str], log: Path) -> int:
 
 
 def _status(args, parts: list[Part]) -> None:
+    from sacla_jax.run_lock import describe_holder, holder
+
+    if (found := holder(args.runs / args.env, "chain")) is not None:
+        print(f"chain: {describe_holder(found)} takes the parts on, log {args.runs / args.env / 'chain.log'}")
     for part in parts:
         what, detail = state(part, args.runs, args.archive)
         print(f"{part.name:<4} {','.join(part.methods):<22} seed {part.seed}  {what:<9} {detail}")
@@ -251,23 +256,94 @@ def _status(args, parts: list[Part]) -> None:
           f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
 
 
+def pending(args, parts: list[Part]) -> tuple[Part | None, str | None, str | None]:
+    """The first part not archived yet, its state and detail; Nones once all are."""
+    states = ((p, *state(p, args.runs, args.archive)) for p in parts)
+    return next(((p, w, d) for p, w, d in states if w != "archived"), (None, None, None))
+
+
+def steps(part: Part, what: str, args) -> list[list[str]]:
+    """The commands that take `part` on from `what`: an evaluation is archived at once."""
+    first = command(part, what, args.runs, args.archive)
+    return [first, command(part, "archive", args.runs, args.archive)] if what == "evaluate" else [first]
+
+
 def _next(args, parts: list[Part]) -> None:
-    pending = ((p, *state(p, args.runs, args.archive)) for p in parts)
-    part, what, detail = next(((p, w, d) for p, w, d in pending if w != "archived"), (None, None, None))
+    from sacla_jax.run_lock import describe_holder, holder
+
+    if (chain := holder(args.runs / args.env, "chain")) is not None:
+        print(f"a chain takes the parts on: {describe_holder(chain)}, log {args.runs / args.env / 'chain.log'}")
+        return
+    if args.chain:
+        argv = [sys.executable, "-m", "experiments.parts", "chain", "--env", args.env, "--runs", str(args.runs),
+                "--archive", str(args.archive)]
+        print(shlex.join(argv))
+        if args.start:
+            log = args.runs / args.env / "chain.log"
+            print(f"started as process {_start_detached(argv, log)}, output in {log} (each part's in NAME.log)")
+        return
+    part, what, detail = pending(args, parts)
     if part is None:
         print(f"every part is archived: python -m experiments.parts merge --env {args.env} OUT")
         return
     print(f"part {part.name} ({', '.join(part.methods)}, seed {part.seed}) is {what}: {detail}")
     if what == "running":
         return  # one part at a time: two would share the same cores
-    argv = command(part, what, args.runs, args.archive)
-    if what == "evaluate":  # and archive it once evaluated
-        then = command(part, "archive", args.runs, args.archive)
-        argv = ["bash", "-c", f"{shlex.join(argv)} && {shlex.join(then)}"]
+    argvs = steps(part, what, args)
+    argv = argvs[0] if len(argvs) == 1 else ["bash", "-c", " && ".join(map(shlex.join, argvs))]
     print(shlex.join(argv))
     if args.start:
         log = args.runs / args.env / f"{part.name}.log"
         print(f"started as process {_start_detached(argv, log)}, output in {log}")
+
+
+def chain(args, parts: list[Part], run=subprocess.run) -> int:
+    """Take the parts on, step after step (train, evaluate, archive, the next part), until all
+    are archived; 0 then. It stops (1) after a step that fails, a training that ends
+    unfinished (`stop`, a crash), or a SIGINT/SIGTERM to this process, which lets the step
+    in flight end first: the trainer gets its own SIGINT from `stop` and checkpoints.
+    Every step's output goes to its part's NAME.log. `run` runs a step (tests pass a fake)."""
+    import signal
+
+    from sacla_jax.config import ConfigError
+    from sacla_jax.run_lock import hold
+
+    stopping = []
+    before = {sig: signal.signal(sig, lambda *_: stopping.append(True)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with hold(args.runs / args.env, ConfigError, role="chain"):
+            return _chain_steps(args, parts, run, stopping)
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
+def _chain_steps(args, parts: list[Part], run, stopping: list) -> int:
+    import time
+
+    say = lambda text: print(f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {text}", flush=True)
+    while not stopping:
+        part, what, detail = pending(args, parts)
+        if part is None:
+            say(f"every part is archived: python -m experiments.parts merge --env {args.env} OUT")
+            return 0
+        if what == "running":
+            say(f"part {part.name} is running in another process ({detail}): the chain stops")
+            return 1
+        for argv in steps(part, what, args):
+            say(f"part {part.name} ({what}): {shlex.join(argv)}")
+            log = args.runs / args.env / f"{part.name}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with log.open("ab") as out:
+                code = run(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
+            if code != 0:
+                say(f"part {part.name}: the step ended with exit status {code} (see {log}): the chain stops")
+                return 1
+        if what in ("new", "training") and state(part, args.runs, args.archive)[0] == "training":
+            say(f"part {part.name}: training stopped before its end (checkpointed): the chain stops")
+            return 1
+    say("stopped by a signal, after the step in flight: `next --start --chain` goes on")
+    return 1
 
 
 def _stop(args, parts: list[Part]) -> None:
@@ -277,6 +353,12 @@ def _stop(args, parts: list[Part]) -> None:
     from sacla_jax.run_lock import holder
 
     stopped = 0
+    if (found := holder(args.runs / args.env, "chain")) and found.get("pid"):
+        try:  # first: it lets the trainer's step end, then starts nothing more
+            os.kill(found["pid"], signal.SIGINT)
+            print(f"the chain, process {found['pid']}: sent SIGINT; it starts no further step")
+        except ProcessLookupError:
+            pass
     for part in parts:
         # the pid of a process that holds the lock now: never a stale file's recycled pid
         if not (pid := (holder(args.runs / args.env / part.name) or {}).get("pid")):
@@ -317,10 +399,12 @@ def main(argv=None) -> int:
     from sacla_jax.config import ConfigError
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("status", "next", "stop", "archive", "merge"))
+    parser.add_argument("what", choices=("status", "next", "stop", "archive", "merge", "chain"))
     parser.add_argument("path", nargs="?", type=Path, help="archive: the part's run directory; merge: OUT")
     parser.add_argument("--env", default="fetch_reach", choices=("pendulum", "fetch_reach"))
     parser.add_argument("--start", action="store_true", help="next: run the command detached, log beside the run")
+    parser.add_argument("--chain", action="store_true", help="next: the chain of every step of every part "
+                        "left, one after another (the `chain` command), instead of one step")
     parser.add_argument("--overwrite", action="store_true", help="merge: replace OUT")
     parser.add_argument("--runs", type=Path, default=RUNS, help=f"where parts train (default {RUNS})")
     parser.add_argument("--archive", type=Path, default=ARCHIVE, help="where finished parts are kept "
@@ -330,6 +414,8 @@ def main(argv=None) -> int:
         parser.error("archive needs the part's run directory" if args.what == "archive" else "merge needs OUT")
     parts = paper_parts(args.env)
     try:
+        if args.what == "chain":
+            return chain(args, parts)
         {"status": _status, "next": _next, "stop": _stop, "archive": _archive, "merge": _merge}[args.what](args, parts)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -29,7 +29,7 @@ TRIES = 20  # LOCK_NB attempts, 25 ms apart: a `holder()` probe holds the lock f
 PAUSE_S = 0.025
 
 
-ROLES = {"train": ".lock", "evaluate": ".evaluate.lock"}
+ROLES = {"train": ".lock", "evaluate": ".evaluate.lock", "chain": ".chain.lock"}  # chain: experiments.parts
 
 
 def lock_path(run_dir: Path, role: str = "train") -> Path:

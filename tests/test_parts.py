@@ -7,6 +7,8 @@ import os
 import shlex
 import shutil
 import socket
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -201,7 +203,7 @@ def test_next_chains_evaluate_and_archive_with_the_grids_folders(tmp_path, capsy
 
     runs, archive = tmp_path / "runs", tmp_path / "my archive"
     plan = P.plan(GRID)
-    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, start=False)
+    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, start=False, chain=False)
     run = part_run(runs, plan[0])
     (run / "roa.json").unlink()
     P._next(args, plan)
@@ -247,3 +249,102 @@ def test_archive_waits_for_an_evaluation_and_keeps_the_npz_it_checked(tmp_path, 
     assert "archived into" in captured.out and (archive / "pendulum" / "a0" / "roa.json").is_file()
     assert "run 1 (sacla:0.5, seed 0) failed in training: critic_loss became non-finite at step 123" in captured.err
     assert not list(tmp_path.glob("runs/pendulum/.*lock"))  # released
+
+
+class FakeSteps:
+    """Stands in for subprocess.run in `parts.chain`: each command's effect on the fake
+    run directories (train: trained, not evaluated; evaluate: roa.json; archive: the real
+    archive_part), a failure or an interruption where asked, and the commands seen."""
+
+    def __init__(self, runs, archive, plan, fail=None, interrupt=None, signal_at=None):
+        self.runs, self.archive, self.plan = runs, archive, plan
+        self.fail, self.interrupt, self.signal_at = fail, interrupt, signal_at
+        self.seen = []
+
+    def __call__(self, argv, stdout, stderr, stdin):
+        import signal
+
+        tool, verb = argv[2], argv[3]
+        if tool == "sacla_jax" and verb == "train":
+            run = Path(argv[argv.index("--out") + 1] if "--out" in argv else argv[5])
+        else:
+            run = Path(argv[4])
+        part = next(p for p in self.plan if p.name == run.name)
+        step = "archive" if tool == "experiments.parts" else verb
+        self.seen.append((part.name, step))
+        stdout.write(f"{part.name} {step}\n".encode())
+        if (part.name, step) == self.fail:
+            return subprocess.CompletedProcess(argv, 3)
+        if step == "train" and "--resume" in argv:
+            (run / "summary.saved").rename(run / "summary.json")
+        elif step == "train":
+            part_run(self.runs, part)
+            (run / "roa.json").rename(run / "roa.saved")
+            if part.name == self.interrupt:  # SIGINT: checkpointed, not finished
+                (run / "summary.json").rename(run / "summary.saved")
+        elif step == "evaluate":
+            (run / "roa.saved").rename(run / "roa.json")
+        else:
+            assert argv[5:] == ["--env", "pendulum", "--archive", str(self.archive)]
+            P.archive_part(run, self.plan, self.archive)
+        if (part.name, step) == self.signal_at:
+            os.kill(os.getpid(), signal.SIGINT)  # as `parts stop` sends the chain
+        return subprocess.CompletedProcess(argv, 0)
+
+
+def chain_args(tmp_path):
+    import argparse
+
+    return argparse.Namespace(env="pendulum", runs=tmp_path / "runs", archive=tmp_path / "archive", start=False,
+                              chain=False)
+
+
+def test_the_chain_takes_every_part_from_new_to_archived_in_order(tmp_path, capsys):
+    import signal
+
+    args, plan = chain_args(tmp_path), P.plan(GRID)
+    handler = signal.getsignal(signal.SIGINT)
+    fake = FakeSteps(args.runs, args.archive, plan)
+    assert P.chain(args, plan, run=fake) == 0
+    assert fake.seen == [(p.name, s) for p in plan for s in ("train", "evaluate", "archive")]
+    assert P.complete_seeds(plan, args.archive) == plan
+    assert "every part is archived" in capsys.readouterr().out
+    assert (args.runs / "pendulum" / "b1.log").read_text() == "b1 train\nb1 evaluate\nb1 archive\n"
+    assert signal.getsignal(signal.SIGINT) is handler  # restored
+    assert not list(args.runs.glob(".*lock"))
+    assert P.chain(args, plan, run=fake) == 0 and len(fake.seen) == 12  # nothing left to do
+
+
+@pytest.mark.parametrize("case", ["fail", "interrupt", "signal"])
+def test_the_chain_stops_after_a_failed_interrupted_or_signalled_step(tmp_path, capsys, case):
+    args, plan = chain_args(tmp_path), P.plan(GRID)
+    fake = FakeSteps(args.runs, args.archive, plan, fail=("b0", "evaluate") if case == "fail" else None,
+                     interrupt="b0" if case == "interrupt" else None,
+                     signal_at=("b0", "train") if case == "signal" else None)
+    assert P.chain(args, plan, run=fake) == 1
+    # the step in flight ends (a signalled chain finishes b0's training), then nothing more
+    want = {"fail": [("b0", "train"), ("b0", "evaluate")], "interrupt": [("b0", "train")],
+            "signal": [("b0", "train")]}[case]
+    assert fake.seen == [("a0", "train"), ("a0", "evaluate"), ("a0", "archive"), *want]
+    out = capsys.readouterr().out
+    assert {"fail": "exit status 3", "interrupt": "training stopped before its end",
+            "signal": "stopped by a signal"}[case] in out
+    assert [p.name for p in plan if P.state(p, args.runs, args.archive)[0] == "archived"] == ["a0"]
+    fake.fail = fake.interrupt = fake.signal_at = None
+    assert P.chain(args, plan, run=fake) == 0  # a new chain goes on from there
+    assert fake.seen[len(want) + 3][0] == "b0" and P.complete_seeds(plan, args.archive) == plan
+
+
+def test_one_chain_at_a_time_and_next_defers_to_it(tmp_path, capsys, lock_holder):
+    args, plan = chain_args(tmp_path), P.plan(GRID)
+    other = lock_holder(args.runs / "pendulum", "chain")
+    with pytest.raises(ConfigError, match=f"in use by process {other.pid} \\(chain"):
+        P.chain(args, plan, run=FakeSteps(args.runs, args.archive, plan))
+    P._next(args, plan)
+    assert f"a chain takes the parts on: process {other.pid} (chain" in capsys.readouterr().out
+    P._status(args, plan)
+    assert f"chain: process {other.pid} (chain" in capsys.readouterr().out
+    P._stop(args, plan)
+    assert f"the chain, process {other.pid}: sent SIGINT" in capsys.readouterr().out
+    assert other.wait(timeout=10) == -2
+    assert not (args.runs / "pendulum" / "a0").exists()  # nothing was started

@@ -57,9 +57,11 @@ def grid_config(env: str, steps: int | None):
     return preset(spec.pop("env"), **spec)
 
 
-def _cell(stats: dict | None) -> str:
+def _cell(stats: dict | None, seeds: int) -> str:
     if not stats or stats.get("mean") is None:
         return "n/a"
+    if seeds < 2:  # roa.json's std of one value is 0, which is no spread
+        return f"{stats['mean']:.2f} (1 seed)"
     return f"{stats['mean']:.2f} +- {stats['std']:.2f}"
 
 
@@ -123,7 +125,7 @@ def _tables(env: str, roa: dict) -> list[str]:
     ]
     for method, paper in PAPER[env].items():
         stats = roa["methods"].get(method, {})
-        cells = " | ".join(_cell(stats.get(k)) for k in ESTIMATORS)
+        cells = " | ".join(_cell(stats.get(k), len(stats.get("seeds", []))) for k in ESTIMATORS)
         lines.append(f"| {method} | {cells} | {paper[0]:.2f} +- {paper[1]:.2f} |")
     if "goalbox" in roa["point_sets"]:
         lines += [
@@ -136,7 +138,8 @@ def _tables(env: str, roa: dict) -> list[str]:
         ]
         for method in PAPER[env]:
             stats = roa["methods"].get(method, {})
-            lines.append(f"| {method} | " + " | ".join(_cell(stats.get(f"{k}_goalbox")) for k in ESTIMATORS) + " |")
+            cells = " | ".join(_cell(stats.get(f"{k}_goalbox"), len(stats.get("seeds", []))) for k in ESTIMATORS)
+            lines.append(f"| {method} | {cells} |")
     return lines
 
 
@@ -181,7 +184,8 @@ def _ordering(env: str, roa: dict) -> list[str]:
         if min(seeds[a], seeds[b]) > 1:
             se = (stats[a]["std"] ** 2 / seeds[a] + stats[b]["std"] ** 2 / seeds[b]) ** 0.5
         if not gap >= 2 * se:  # NaN (one seed) counts as unresolved
-            close.append(f"{a} - {b} = {gap:.1f} points (standard error {se:.1f})")
+            spread = f"standard error {se:.1f}" if se == se else "one seed, no standard error"
+            close.append(f"{a} - {b} = {gap:.1f} points ({spread})")
     if order_ours == order_paper:
         verdict = "The paper's ordering reproduces in the means"
         verdict += (", but within seed noise: " + "; ".join(close) + ".") if close \

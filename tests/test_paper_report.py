@@ -26,7 +26,7 @@ def test_other_ordering_or_one_seed_or_a_missing_method():
     (line,) = [s for s in _ordering("pendulum", _roa([40.0, 50.0, 60.0, 70.0], 1.0)) if s]
     assert "does NOT reproduce" in line and "Nor is" not in line
     (line,) = [s for s in _ordering("pendulum", _roa([85.0, 75.0, 65.0, 55.0], 0.0, seeds=1)) if s]
-    assert "within seed noise" in line and "standard error nan" in line  # one seed resolves nothing
+    assert "within seed noise" in line and "(one seed, no standard error)" in line  # one seed resolves nothing
     roa = _roa([85.0, 75.0, 65.0, 55.0], 1.0)
     roa["methods"][PAPER_ORDER[-1]]["roa_wm_sample"]["mean"] = None
     (line,) = [s for s in _ordering("pendulum", roa) if s]
@@ -50,3 +50,16 @@ def test_make_paper_refuses_to_continue_another_grid(tmp_path, capsys):
     assert stop.value.code == 2
     assert "holds another grid (total_steps: 1000, this one 2000)" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["config.json"]
+
+
+def test_a_method_of_one_seed_shows_no_spread_in_the_tables():
+    from experiments.paper import _tables
+
+    roa = _roa([85.0, 75.0, 65.0, 55.0], 0.0, seeds=1)
+    roa["point_sets"] = {"main": {}}
+    rows = [line for line in _tables("pendulum", roa) if line.startswith(f"| {PAPER_ORDER[0]} |")]
+    assert rows == [f"| {PAPER_ORDER[0]} | 85.00 (1 seed) | n/a | n/a | n/a | "
+                    f"{PAPER['pendulum'][PAPER_ORDER[0]][0]:.2f} +- {PAPER['pendulum'][PAPER_ORDER[0]][1]:.2f} |"]
+    roa = _roa([85.0, 75.0, 65.0, 55.0], 2.5, seeds=2)
+    roa["point_sets"] = {"main": {}}
+    assert "| 85.00 +- 2.50 |" in "\n".join(_tables("pendulum", roa))

@@ -347,7 +347,8 @@ def _chain_steps(args, parts: list[Part], run, stopping: list) -> int:
 
 
 def _stop(args, parts: list[Part]) -> None:
-    """SIGINT to every part's live trainer: it finishes its chunk, checkpoints and exits."""
+    """SIGINT to the chain, which then starts no further step, and to every part's live
+    trainer: it finishes its chunk, checkpoints and exits."""
     import signal
 
     from sacla_jax.run_lock import holder

@@ -113,7 +113,7 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
         if (run / "config.json").is_file():
             check_part(run, part)
         return "running", (f"{run}: {', '.join(map(describe_holder, busy))} "
-                           f"(checkpoint {latest_step(run / 'checkpoints') or 0:,})")
+                           f"(checkpoint {latest_step(run / 'checkpoints') or 0:,}{pace(run, part)})")
     if not (run / "config.json").is_file():
         return "new", str(run)
     check_part(run, part)
@@ -124,6 +124,18 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
         return ("archive" if evaluated else "evaluate"), str(run)
     step = latest_step(run / "checkpoints") or 0
     return "training", f"{run} (checkpoint {step:,} of {part.config.total_steps:,})"
+
+
+def pace(run: Path, part: Part) -> str:
+    """', 45 steps/s, about 1:33 h left' from when the last two checkpoints were written
+    (a resume between them makes it slower than it is); '' while fewer exist."""
+    written = sorted((int(p.name), p.stat().st_mtime) for p in (run / "checkpoints").glob("*") if p.name.isdigit())
+    if len(written) < 2 or written[-1][1] <= written[-2][1]:
+        return ""
+    (s0, t0), (s1, t1) = written[-2:]
+    rate = (s1 - s0) / (t1 - t0)
+    left = max(part.config.total_steps - s1, 0) / rate
+    return f", {rate:.0f} steps/s, about {int(left // 3600)}:{int(left % 3600 // 60):02d} h left"
 
 
 def command(part: Part, what: str, runs: Path = RUNS, archive: Path = ARCHIVE) -> list[str]:

@@ -348,3 +348,19 @@ def test_one_chain_at_a_time_and_next_defers_to_it(tmp_path, capsys, lock_holder
     assert f"the chain, process {other.pid}: sent SIGINT" in capsys.readouterr().out
     assert other.wait(timeout=10) == -2
     assert not (args.runs / "pendulum" / "a0").exists()  # nothing was started
+
+
+def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_holder):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    part = P.plan(GRID)[0]
+    run = runs / "pendulum" / part.name
+    trainer = lock_holder(run)
+    assert P.state(part, runs, archive)[1].endswith("(checkpoint 0)")  # none yet: no pace
+    assert part.config.total_steps == 300
+    for step, at in ((50, 0.0), (100, 1000.0), (110, 1010.0)):  # 10 steps in 10 s; 190 left
+        (run / "checkpoints" / str(step)).mkdir(parents=True)
+        os.utime(run / "checkpoints" / str(step), (at, at))
+    (run / "checkpoints" / "120.orbax-checkpoint-tmp-7").mkdir()  # one being written: not counted
+    assert P.pace(run, part) == ", 1 steps/s, about 0:03 h left"
+    detail = P.state(part, runs, archive)[1]
+    assert f"process {trainer.pid}" in detail and detail.endswith(", 1 steps/s, about 0:03 h left)")

@@ -12,6 +12,7 @@ parts are the very runs the one program would train, and `sacla-jax merge` joins
   python -m experiments.parts stop --env fetch_reach     # SIGINT: the trainer checkpoints and exits
   python -m experiments.parts archive runs/parts/fetch_reach/a0
   python -m experiments.parts merge --env fetch_reach runs/fetch_reach-parts
+  python -m experiments.parts report --env fetch_reach   # once all are archived: merge, plot, report
 
 A part trains into runs/parts/ENV/NAME (NAME = method-group letter + seed: a0 is the first
 two methods with seed 0). Once trained and evaluated, `archive` checks its config against
@@ -19,7 +20,8 @@ the grid's and copies its small files into experiments/results/parts/ENV/NAME, w
 keeps: roa_points.npz without its per-point state arrays, which no figure reads and which
 are three quarters of it. `merge` joins the archived parts of the seeds every method group
 has finished into one run directory, for `sacla-jax plot` and `experiments.paper
---report-only`.
+--report-only`; `report` does all three once every part is archived, and the chain runs it
+as its last step.
 """
 
 from __future__ import annotations
@@ -296,7 +298,7 @@ def _next(args, parts: list[Part]) -> None:
         return
     part, what, detail = pending(args, parts)
     if part is None:
-        print(f"every part is archived: python -m experiments.parts merge --env {args.env} OUT")
+        print(f"every part is archived: python -m experiments.parts report --env {args.env}")
         return
     print(f"part {part.name} ({', '.join(part.methods)}, seed {part.seed}) is {what}: {detail}")
     if what == "running":
@@ -337,8 +339,14 @@ def _chain_steps(args, parts: list[Part], run, stopping: list) -> int:
     while not stopping:
         part, what, detail = pending(args, parts)
         if part is None:
-            say(f"every part is archived: python -m experiments.parts merge --env {args.env} OUT")
-            return 0
+            argv = [sys.executable, "-m", "experiments.parts", "report", "--env", args.env, "--runs",
+                    str(args.runs), "--archive", str(args.archive)]
+            say(f"every part is archived; the report: {shlex.join(argv)}")
+            with (args.runs / args.env / "report.log").open("ab") as out:
+                code = run(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
+            say("the report is written" if code == 0 else
+                f"the report ended with exit status {code} (see report.log): run `parts report` again")
+            return 0 if code == 0 else 1
         if what == "running":
             say(f"part {part.name} is running in another process ({detail}): the chain stops")
             return 1
@@ -395,6 +403,51 @@ def _archive(args, parts: list[Part]) -> None:
               "it stays in the grid as trained", file=sys.stderr)
 
 
+def report_paths(args) -> tuple[Path, Path]:
+    """(merged run directory, report): runs/ENV-parts and experiments/results/ENV_parts.md
+    unless given (`path`, `--results`)."""
+    out = args.path or args.runs.parent / f"{args.env}-parts"
+    return out, args.results or HERE / "results" / f"{args.env}_parts.md"
+
+
+def hardware_line(parts: list[Part], archive: Path) -> str:
+    """Where the archived parts trained (their summaries' segments) and how, for the report."""
+    from sacla_jax.checkpoint import read_json
+    from sacla_jax.config import ConfigError
+
+    seen = {}
+    for part in parts:
+        summary = read_json(archive / part.config.env / part.name / "summary.json", ConfigError, "archive: ")
+        for seg in summary.get("segments", []):
+            seen.setdefault(f"{seg.get('platform')} ({seg.get('devices')} {seg.get('device_kind')} devices)", None)
+    where = ", ".join(seen) or "unknown (no segments in the summaries)"
+    return (f"{where}, matmul precision {parts[0].config.matmul_precision}; {len(parts)} parts of "
+            f"{METHODS_PER_PART} runs, trained one after another with `python -m experiments.parts`")
+
+
+def _report(args, parts: list[Part]) -> None:
+    """Every part archived: merge them, plot the merged grid and write its paper report."""
+    from experiments.paper import write_report
+    from sacla_jax.cli import main as cli
+    from sacla_jax.config import ConfigError
+
+    done = complete_seeds(parts, args.archive)
+    if len(done) < len(parts):
+        raise ConfigError(f"report: {len(done)} of {len(parts)} parts are archived in full seeds; the report "
+                          "needs every one (see `parts status`), or use `merge` for the seeds so far")
+    out, results = report_paths(args)
+    args.path, args.overwrite = out, True  # an earlier merge is replaced; merge refuses anything else there
+    _merge(args, parts)
+    if cli(["plot", str(out)]) != 0:
+        raise ConfigError(f"report: `sacla-jax plot {out}` failed")
+    train = (f"python -m experiments.parts next --start --chain --env {args.env}: per part `sacla-jax train "
+             f"--env {args.env} --methods M1,M2 --seeds 1 --seed-offset SEED --steps "
+             f"{parts[0].config.total_steps}`, `sacla-jax evaluate`, `parts archive`; then `parts report`")
+    command = f"python -m experiments.parts report --env {args.env}"
+    write_report(args.env, out, results, command, hardware_line(parts, args.archive), train)
+    print(f"wrote {results} (figures beside it) from {out}")
+
+
 def _merge(args, parts: list[Part]) -> None:
     from sacla_jax.config import ConfigError
     from sacla_jax.merge import describe, merge_dirs
@@ -412,8 +465,11 @@ def main(argv=None) -> int:
     from sacla_jax.config import ConfigError
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("status", "next", "stop", "archive", "merge", "chain"))
-    parser.add_argument("path", nargs="?", type=Path, help="archive: the part's run directory; merge: OUT")
+    parser.add_argument("what", choices=("status", "next", "stop", "archive", "merge", "chain", "report"))
+    parser.add_argument("path", nargs="?", type=Path, help="archive: the part's run directory; merge: OUT; "
+                        "report: the merged directory (default runs/ENV-parts)")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="report: the report (default experiments/results/ENV_parts.md)")
     parser.add_argument("--env", default="fetch_reach", choices=("pendulum", "fetch_reach"))
     parser.add_argument("--start", action="store_true", help="next: run the command detached, log beside the run")
     parser.add_argument("--chain", action="store_true", help="next: the chain of every step of every part "
@@ -429,7 +485,8 @@ def main(argv=None) -> int:
     try:
         if args.what == "chain":
             return chain(args, parts)
-        {"status": _status, "next": _next, "stop": _stop, "archive": _archive, "merge": _merge}[args.what](args, parts)
+        {"status": _status, "next": _next, "stop": _stop, "archive": _archive, "merge": _merge,
+         "report": _report}[args.what](args, parts)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

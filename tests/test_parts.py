@@ -265,6 +265,10 @@ class FakeSteps:
         import signal
 
         tool, verb = argv[2], argv[3]
+        if verb == "report":
+            assert argv[4:] == ["--env", "pendulum", "--runs", str(self.runs), "--archive", str(self.archive)]
+            self.seen.append(("all", "report"))
+            return subprocess.CompletedProcess(argv, self.fail == ("all", "report"))
         if tool == "sacla_jax" and verb == "train":
             run = Path(argv[argv.index("--out") + 1] if "--out" in argv else argv[5])
         else:
@@ -306,13 +310,15 @@ def test_the_chain_takes_every_part_from_new_to_archived_in_order(tmp_path, caps
     handler = signal.getsignal(signal.SIGINT)
     fake = FakeSteps(args.runs, args.archive, plan)
     assert P.chain(args, plan, run=fake) == 0
-    assert fake.seen == [(p.name, s) for p in plan for s in ("train", "evaluate", "archive")]
+    assert fake.seen == [(p.name, s) for p in plan for s in ("train", "evaluate", "archive")] + [("all", "report")]
     assert P.complete_seeds(plan, args.archive) == plan
-    assert "every part is archived" in capsys.readouterr().out
+    assert "every part is archived; the report: " in capsys.readouterr().out
     assert (args.runs / "pendulum" / "b1.log").read_text() == "b1 train\nb1 evaluate\nb1 archive\n"
     assert signal.getsignal(signal.SIGINT) is handler  # restored
     assert not list(args.runs.glob(".*lock"))
-    assert P.chain(args, plan, run=fake) == 0 and len(fake.seen) == 12  # nothing left to do
+    assert P.chain(args, plan, run=fake) == 0 and fake.seen[13:] == [("all", "report")]  # only the report left
+    fake.fail = ("all", "report")
+    assert P.chain(args, plan, run=fake) == 1 and "run `parts report` again" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("case", ["fail", "interrupt", "signal"])
@@ -333,6 +339,7 @@ def test_the_chain_stops_after_a_failed_interrupted_or_signalled_step(tmp_path, 
     fake.fail = fake.interrupt = fake.signal_at = None
     assert P.chain(args, plan, run=fake) == 0  # a new chain goes on from there
     assert fake.seen[len(want) + 3][0] == "b0" and P.complete_seeds(plan, args.archive) == plan
+    assert fake.seen[-1] == ("all", "report")
 
 
 def test_one_chain_at_a_time_and_next_defers_to_it(tmp_path, capsys, lock_holder):
@@ -364,3 +371,39 @@ def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_h
     assert P.pace(run, part) == ", 1 steps/s, about 0:03 h left"
     detail = P.state(part, runs, archive)[1]
     assert f"process {trainer.pid}" in detail and detail.endswith(", 1 steps/s, about 0:03 h left)")
+
+
+def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_archived(tmp_path, capsys):
+    import argparse
+
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    plan = P.plan(GRID)
+    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, path=None, results=None, overwrite=False)
+
+    def trained(part):  # where it trained, as summary.json's segments say
+        run = part_run(runs, part)
+        summary = json.loads((run / "summary.json").read_text())
+        segment = {"platform": "cpu", "devices": 2, "device_kind": "cpu", "wall_s": 60.0}
+        (run / "summary.json").write_text(json.dumps({**summary, "segments": [segment]}))
+        return run
+
+    for part in plan[:3]:
+        P.archive_part(trained(part), plan, archive)
+    with pytest.raises(ConfigError, match="report: 2 of 4 parts are archived in full seeds"):
+        P._report(args, plan)
+    P.archive_part(trained(plan[3]), plan, archive)
+    out, results = tmp_path / "pendulum-parts", tmp_path / "r.md"
+    assert P.report_paths(args)[0] == out
+    args.results = results
+    P._report(args, plan)
+    text = results.read_text()
+    assert "(4 methods x 2 seeds)" in text and "in 4 programs (split by method and by seed; " in text
+    assert "- hardware: cpu (2 cpu devices), matmul precision highest; 4 parts of 2 runs" in text
+    assert "per part `sacla-jax train --env pendulum --methods M1,M2 --seeds 1 --seed-offset SEED" in text
+    assert (tmp_path / "r_figures").is_dir() and any((tmp_path / "r_figures").iterdir())
+    args.path = None
+    P._report(args, plan)  # again: its own earlier merge is replaced, nothing else is
+    (out / "merged_from.json").unlink()
+    args.path = None
+    with pytest.raises(ConfigError, match="not an earlier merge's"):
+        P._report(args, plan)

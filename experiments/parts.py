@@ -45,6 +45,7 @@ COPIED = ("config.json", "runs.json", "metrics.jsonl", "summary.json")  # and ro
 # 16-d states per point and run: diagnostics (evaluate keeps them), not read by any figure
 STATE_ARRAYS = ("true_next", "true_start", "wm_mean", "wm_std")
 METHODS_PER_PART = 2
+POLL_S = 30.0  # how often a chain looks whether a part another process runs has ended
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,7 +314,8 @@ def _next(args, parts: list[Part]) -> None:
 
 def chain(args, parts: list[Part], run=subprocess.run) -> int:
     """Take the parts on, step after step (train, evaluate, archive, the next part), until all
-    are archived; 0 then. It stops (1) after a step that fails, a training that ends
+    are archived, and then the report; 0 then. A part that another process trains or
+    evaluates is waited for. It stops (1) after a step that fails, a training that ends
     unfinished (`stop`, a crash), or a SIGINT/SIGTERM to this process, which lets the step
     in flight end first: the trainer gets its own SIGINT from `stop` and checkpoints.
     Every step's output goes to its part's NAME.log. `run` runs a step (tests pass a fake)."""
@@ -347,9 +349,11 @@ def _chain_steps(args, parts: list[Part], run, stopping: list) -> int:
             say("the report is written" if code == 0 else
                 f"the report ended with exit status {code} (see report.log): run `parts report` again")
             return 0 if code == 0 else 1
-        if what == "running":
-            say(f"part {part.name} is running in another process ({detail}): the chain stops")
-            return 1
+        if what == "running":  # a process this chain did not start (an earlier chain's, say)
+            say(f"part {part.name} is running in another process ({detail}): waiting for it to end")
+            while not stopping and state(part, args.runs, args.archive)[0] == "running":
+                time.sleep(POLL_S)
+            continue
         for argv in steps(part, what, args):
             say(f"part {part.name} ({what}): {shlex.join(argv)}")
             log = args.runs / args.env / f"{part.name}.log"

@@ -407,3 +407,18 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
     args.path = None
     with pytest.raises(ConfigError, match="not an earlier merge's"):
         P._report(args, plan)
+
+
+def test_the_chain_waits_for_a_part_another_process_runs(tmp_path, capsys, lock_holder, monkeypatch):
+    import threading
+
+    args, plan = chain_args(tmp_path), P.plan(GRID)
+    run = part_run(args.runs, plan[0])
+    (run / "roa.json").rename(run / "roa.saved")  # trained, and being evaluated by another process
+    other = lock_holder(run, "evaluate")
+    monkeypatch.setattr(P, "POLL_S", 0.05)
+    threading.Timer(0.5, other.kill).start()
+    fake = FakeSteps(args.runs, args.archive, plan)
+    assert P.chain(args, plan, run=fake) == 0
+    assert fake.seen[:2] == [("a0", "evaluate"), ("a0", "archive")]  # once it had ended
+    assert f"part a0 is running in another process ({run}: process {other.pid} (evaluate" in capsys.readouterr().out

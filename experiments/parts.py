@@ -116,7 +116,8 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
         if (run / "config.json").is_file():
             check_part(run, part)
         return "running", (f"{run}: {', '.join(map(describe_holder, busy))} "
-                           f"(checkpoint {latest_step(run / 'checkpoints') or 0:,}{pace(run, part)})")
+                           f"(checkpoint {latest_step(run / 'checkpoints') or 0:,}"
+                           f"{pace(run, part) if holder(run, 'train') else ''})")  # no pace while evaluated
     if not (run / "config.json").is_file():
         return "new", str(run)
     check_part(run, part)

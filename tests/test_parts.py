@@ -358,6 +358,8 @@ def test_one_chain_at_a_time_and_next_defers_to_it(tmp_path, capsys, lock_holder
 
 
 def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_holder):
+    from sacla_jax.run_lock import lock_path
+
     runs, archive = tmp_path / "runs", tmp_path / "archive"
     part = P.plan(GRID)[0]
     run = runs / "pendulum" / part.name
@@ -371,6 +373,12 @@ def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_h
     assert P.pace(run, part) == ", 1 steps/s, about 0:03 h left"
     detail = P.state(part, runs, archive)[1]
     assert f"process {trainer.pid}" in detail and detail.endswith(", 1 steps/s, about 0:03 h left)")
+    trainer.kill()
+    trainer.wait()
+    evaluation = lock_holder(run, "evaluate")  # its checkpoints' pace says nothing about an evaluation
+    assert P.state(part, runs, archive)[1].endswith(f"process {evaluation.pid} (evaluate, since "
+                                                    f"{json.loads(lock_path(run, 'evaluate').read_text())['started']}) "
+                                                    "(checkpoint 110)")
 
 
 def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_archived(tmp_path, capsys):

@@ -425,7 +425,7 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tiny_run, tmp_path, lock_ho
     with pytest.raises(RunDirError, match=rf"in use by process {other.pid} \(train, since .*kill -INT {other.pid}"):
         train(None, copy, resume=True, **quiet)
     assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
-    assert latest_step(copy / "checkpoints") == 150
+    assert latest_step(copy / "checkpoints") == 150 and lock.is_file()  # not ours to remove
     other.send_signal(signal.SIGKILL)  # no clean-up: its lock file stays, naming it
     other.wait()
     assert json.loads(lock.read_text())["pid"] == other.pid

@@ -246,6 +246,20 @@ def _leading(part: Part, name: str, rows: int, what: str) -> np.ndarray:
     return arr
 
 
+def _trailing_alike(parts: list[Part], name: str, pieces: list[np.ndarray]) -> None:
+    """The parts' arrays `name` stack only with equal shapes past the leading axis. roa.json
+    does not record every setting that sets them (the value surface's --surface-samples and
+    --surface-steps), so a difference is named here rather than failing inside numpy."""
+    for part, arr in zip(parts[1:], pieces[1:], strict=True):
+        if arr.shape[1:] != pieces[0].shape[1:]:
+            hint = ("--surface-samples, --surface-steps" if name.startswith("surface_")
+                    else "--points, --box, --estimators")
+            raise ConfigError(
+                f"roa_points.npz {name}: {parts[0].path} has shape {pieces[0].shape[1:]} per row, "
+                f"{part.path} has {arr.shape[1:]}; evaluate every part with the same settings ({hint})"
+            )
+
+
 def merge_points(parts: list[Part], maps: list[list[int]], merged_runs: list[dict]) -> dict[str, np.ndarray]:
     """roa_points.npz: points* kept once (checked equal); per-run arrays placed at the merged
     run index; surface_* (one row per method, from its first run) kept for the runs that are
@@ -268,6 +282,7 @@ def merge_points(parts: list[Part], maps: list[list[int]], merged_runs: list[dic
             out[name] = parts[0].points[name]
         elif kind == "run":
             pieces = [_leading(part, name, len(part.runs), "runs") for part in parts]
+            _trailing_alike(parts, name, pieces)
             # result_type: the widest of the parts' dtypes (string lengths differ by method)
             merged = np.empty((len(merged_runs), *pieces[0].shape[1:]), np.result_type(*pieces))
             for arr, index in zip(pieces, maps, strict=True):
@@ -276,8 +291,8 @@ def merge_points(parts: list[Part], maps: list[list[int]], merged_runs: list[dic
         elif name == "surface_run":
             out[name] = np.array([run for run, _, _ in surface_keep], parts[0].points[name].dtype)
         else:
-            for part in parts:
-                _leading(part, name, len(part.points["surface_run"]), "surface runs")
+            _trailing_alike(parts, name, [_leading(part, name, len(part.points["surface_run"]), "surface runs")
+                                          for part in parts])
             rows = [part.points[name][i] for _, part, i in surface_keep]
             out[name] = np.stack(rows) if rows else parts[0].points[name][:0]
     return out

@@ -360,6 +360,22 @@ def test_refuses_other_test_points_or_missing_arrays(tmp_path):
         merge_dirs(tmp_path / "out", [a, b])
 
 
+def test_refuses_value_surfaces_or_per_run_arrays_of_another_shape(tmp_path):
+    """--surface-samples and --surface-steps are not in roa.json: a part evaluated with other
+    values is named by its array and the flags, not left to fail inside numpy's stack."""
+    a = fake_run(tmp_path / "a", METHODS[:2])
+    b = fake_run(tmp_path / "b", METHODS[2:])
+    arrays = read_npz(b / "roa_points.npz")
+    np.savez_compressed(b / "roa_points.npz", **{**arrays, "surface_v_samples": arrays["surface_v_samples"][:, :, :5]})
+    with pytest.raises(ConfigError, match=r"surface_v_samples: .*a has shape \(7, 10\) per row, .*b has \(7, 5\)"
+                                          r".*--surface-samples, --surface-steps"):
+        merge_dirs(tmp_path / "out", [a, b])
+    np.savez_compressed(b / "roa_points.npz", **{**arrays, "action": np.repeat(arrays["action"], 2, axis=-1)})
+    with pytest.raises(ConfigError, match=r"roa_points.npz action: .*b has \(25, 2\).*--points"):
+        merge_dirs(tmp_path / "out", [a, b])
+    assert not (tmp_path / "out").exists()
+
+
 def test_refuses_metrics_of_an_unknown_run_or_of_another_length(tmp_path):
     a = fake_run(tmp_path / "a", METHODS[:2], evaluated=False)
     b = fake_run(tmp_path / "b", METHODS[2:], evaluated=False)

@@ -262,11 +262,18 @@ def _start_detached(argv: list[str], log: Path) -> int:
 def _status(args, parts: list[Part]) -> None:
     from sacla_jax.run_lock import describe_holder, holder
 
-    if (found := holder(args.runs / args.env, "chain")) is not None:
+    found = holder(args.runs / args.env, "chain")
+    if found is not None:
         print(f"chain: {describe_holder(found)} takes the parts on, log {args.runs / args.env / 'chain.log'}")
+    states = []
     for part in parts:
         what, detail = state(part, args.runs, args.archive)
+        states.append(what)
         print(f"{part.name:<4} {','.join(part.methods):<22} seed {part.seed}  {what:<9} {detail}")
+    if found is None and any(what not in ("archived", "running") for what in states):
+        # a chain ends with the session that started it, so the next one finds none
+        print(f"no chain runs: `make part ENV={args.env}` (`next --start --chain`) takes the parts on "
+              "from their last checkpoints")
     done = complete_seeds(parts, args.archive)
     print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
           f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")

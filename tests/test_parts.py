@@ -350,11 +350,14 @@ def test_one_chain_at_a_time_and_next_defers_to_it(tmp_path, capsys, lock_holder
     P._next(args, plan)
     assert f"a chain takes the parts on: process {other.pid} (chain" in capsys.readouterr().out
     P._status(args, plan)
-    assert f"chain: process {other.pid} (chain" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"chain: process {other.pid} (chain" in out and "no chain runs" not in out
     P._stop(args, plan)
     assert f"the chain, process {other.pid}: sent SIGINT" in capsys.readouterr().out
     assert other.wait(timeout=10) == -2
     assert not (args.runs / "pendulum" / "a0").exists()  # nothing was started
+    P._status(args, plan)  # the chain is gone, the parts are not done: say what takes them on
+    assert "no chain runs: `make part ENV=pendulum`" in capsys.readouterr().out
 
 
 def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_holder):

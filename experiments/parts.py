@@ -33,6 +33,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 from string import ascii_lowercase
 
@@ -115,9 +116,10 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
     if busy:  # before config.json: a new trainer compiles before writing it
         if (run / "config.json").is_file():
             check_part(run, part)
+        trainer = holder(run, "train")  # no pace while evaluated: its checkpoints' times say nothing
         return "running", (f"{run}: {', '.join(map(describe_holder, busy))} "
                            f"(checkpoint {latest_step(run / 'checkpoints') or 0:,}"
-                           f"{pace(run, part) if holder(run, 'train') else ''})")  # no pace while evaluated
+                           f"{pace(run, part, started_at(trainer)) if trainer else ''})")
     if not (run / "config.json").is_file():
         return "new", str(run)
     check_part(run, part)
@@ -130,16 +132,29 @@ def state(part: Part, runs: Path = RUNS, archive: Path = ARCHIVE) -> tuple[str, 
     return "training", f"{run} (checkpoint {step:,} of {part.config.total_steps:,})"
 
 
-def pace(run: Path, part: Part) -> str:
-    """', 45 steps/s, about 1:33 h left' from when the last two checkpoints were written
-    (a resume between them makes it slower than it is); '' while fewer exist."""
-    written = sorted((int(p.name), p.stat().st_mtime) for p in (run / "checkpoints").glob("*") if p.name.isdigit())
+def pace(run: Path, part: Part, since: float = 0.0) -> str:
+    """', 45 steps/s, about 1:33 h left' from when the last two checkpoints written at or
+    after `since` (the trainer's start: a stop and resume between two checkpoints would
+    count the time between processes) were written; '' while fewer exist."""
+    written = sorted((int(p.name), p.stat().st_mtime) for p in (run / "checkpoints").glob("*")
+                     if p.name.isdigit() and p.stat().st_mtime >= since)
     if len(written) < 2 or written[-1][1] <= written[-2][1]:
         return ""
     (s0, t0), (s1, t1) = written[-2:]
     rate = (s1 - s0) / (t1 - t0)
     left = max(part.config.total_steps - s1, 0) / rate
     return f", {rate:.0f} steps/s, about {int(left // 3600)}:{int(left % 3600 // 60):02d} h left"
+
+
+def started_at(lock: dict) -> float:
+    """A lock's start time in seconds since the epoch (it is written to the second, so one
+    second earlier); 0 when it has none or an unreadable one, which counts every checkpoint."""
+    import calendar
+
+    try:
+        return calendar.timegm(time.strptime(lock["started"], "%Y-%m-%dT%H:%M:%SZ")) - 1.0
+    except (KeyError, TypeError, ValueError):
+        return 0.0
 
 
 def command(part: Part, what: str, runs: Path = RUNS, archive: Path = ARCHIVE) -> list[str]:

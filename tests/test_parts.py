@@ -8,6 +8,7 @@ import shlex
 import shutil
 import socket
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -369,11 +370,17 @@ def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_h
     trainer = lock_holder(run)
     assert P.state(part, runs, archive)[1].endswith("(checkpoint 0)")  # none yet: no pace
     assert part.config.total_steps == 300
-    for step, at in ((50, 0.0), (100, 1000.0), (110, 1010.0)):  # 10 steps in 10 s; 190 left
+    start = P.started_at(json.loads(lock_path(run).read_text()))
+    assert abs(start - time.time()) < 60 and P.started_at({}) == 0.0
+    for step, at in ((40, -3000.0), (50, -2000.0), (100, 1000.0)):  # two from an earlier process
         (run / "checkpoints" / str(step)).mkdir(parents=True)
-        os.utime(run / "checkpoints" / str(step), (at, at))
+        os.utime(run / "checkpoints" / str(step), (start + at, start + at))
+    assert P.pace(run, part, start) == ""  # 50 -> 100 spans the two processes: no pace yet
+    assert P.pace(run, part).startswith(", 0 steps/s")  # as it was before: the gap counted
+    (run / "checkpoints" / "110").mkdir()
+    os.utime(run / "checkpoints" / "110", (start + 1010.0, start + 1010.0))  # 10 steps in 10 s; 190 left
     (run / "checkpoints" / "120.orbax-checkpoint-tmp-7").mkdir()  # one being written: not counted
-    assert P.pace(run, part) == ", 1 steps/s, about 0:03 h left"
+    assert P.pace(run, part, start) == ", 1 steps/s, about 0:03 h left"
     detail = P.state(part, runs, archive)[1]
     assert f"process {trainer.pid}" in detail and detail.endswith(", 1 steps/s, about 0:03 h left)")
     trainer.kill()

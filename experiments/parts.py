@@ -285,13 +285,13 @@ def _status(args, parts: list[Part]) -> None:
         what, detail = state(part, args.runs, args.archive)
         states.append(what)
         print(f"{part.name:<4} {','.join(part.methods):<22} seed {part.seed}  {what:<9} {detail}")
+    done = complete_seeds(parts, args.archive)
+    print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
+          f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
     if found is None and any(what not in ("archived", "running") for what in states):
         # a chain ends with the session that started it, so the next one finds none
         print(f"no chain runs: `make part ENV={args.env}` (`next --start --chain`) takes the parts on "
               "from their last checkpoints")
-    done = complete_seeds(parts, args.archive)
-    print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
-          f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
 
 
 def pending(args, parts: list[Part]) -> tuple[Part | None, str | None, str | None]:

@@ -174,7 +174,8 @@ def test_cli_next_names_the_part_and_its_command(tmp_path, capsys):
     assert f"--seed-offset 0 --steps 320000 --out {runs}/fetch_reach/a0" in out
     assert P.main(["status", *args]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 11 and lines[-1].startswith("0 of 10 parts archived")
+    assert len(lines) == 12 and lines[-2].startswith("0 of 10 parts archived")
+    assert lines[-1].startswith("no chain runs: `make part ENV=fetch_reach`")
     assert P.main(["archive", str(tmp_path / "nothing"), *args]) == 2
     assert "config.json" in capsys.readouterr().err
 

@@ -27,7 +27,7 @@ import numpy as np
 from sacla_jax.checkpoint import latest_step, read_json, restore_state, save_state, write_json_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.run_lock import hold
-from sacla_jax.segments import SegmentsError, append_segment, describe, read_segments, segment_record
+from sacla_jax.segments import SegmentClock, SegmentsError, describe, read_segments, recover_abandoned
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
 
 
@@ -296,8 +296,13 @@ def _train_locked(config, out, resume, overwrite, progress, log, tensorboard) ->
     if resume:
         try:  # read now: a corrupt timing log must stop the run before, not after, training
             read_segments(out)
+            abandoned = recover_abandoned(out)  # a killed process's time, up to its last checkpoint
         except SegmentsError as err:
             raise RunDirError(str(err)) from None
+        if abandoned:
+            log(f"an earlier training process ended without closing its record (killed?): "
+                f"{abandoned['wall_s'] / 60:.1f} min from step {abandoned['from_step']} to its last "
+                f"checkpoint, {abandoned['to_step']}, are on record as abandoned")
     enable_compile_cache()
     jax.config.update("jax_default_matmul_precision", config.matmul_precision)
 
@@ -314,13 +319,12 @@ def _train_locked(config, out, resume, overwrite, progress, log, tensorboard) ->
         + (f", XLA options {dict(trainer.compiler_options)}" if trainer.compiler_options else "")
         + "; compiling the training step first (tens of seconds on a CPU)..."
     )
-    t_start, start_step = time.perf_counter(), step
+    clock = SegmentClock(out, step, len(runs), trainer.mesh.devices.flatten())
     with _StopFlag() as stop:
-        step, rows, steady = _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop)
-    wall = time.perf_counter() - t_start
-    segment = segment_record(start_step, step, wall, steady, len(runs), step >= config.total_steps,
-                             trainer.mesh.devices.flatten())
-    segments = append_segment(out, segment)
+        step, rows, steady = _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop,
+                                   clock.checkpointed)
+    segment, segments = clock.close(step, steady, step >= config.total_steps)
+    wall = segment["wall_s"]
     summary = _summary(runs, rows, step, segments, log)
     if step < config.total_steps:
         log(f"interrupted at step {step} ({_segment_line(segment)}): checkpoint saved; "
@@ -338,9 +342,10 @@ def _segment_line(segment: dict) -> str:
     return f"{done} steps in {_hms(segment['wall_s'])}" + (f", {rate:,.0f} run-steps/s after compile" if rate else "")
 
 
-def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
+def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop, checkpointed):
     """Chunks of log_every steps until done or stopped; returns (step, last rows, steady),
-    steady = (steps, seconds) after the first chunk, whose time holds the compilation."""
+    steady = (steps, seconds) after the first chunk, whose time holds the compilation.
+    checkpointed(step, steady so far) follows every checkpoint."""
     evaluate = _make_eval(config, trainer)
     bar = Progress(config.total_steps, step, progress)
     board = _TensorBoard(out, runs, tensorboard)
@@ -366,6 +371,7 @@ def _loop(config, trainer, state, step, out, runs, progress, tensorboard, stop):
             bar.update(step, rows, len(runs))
             if step % config.checkpoint_every < n or step == config.total_steps or stop.set:
                 save_state(out / "checkpoints", step, state, num_runs=config.num_runs)
+                checkpointed(step, (step - first[0], time.perf_counter() - first[1]) if step > first[0] else None)
             if stop.set:
                 break
     finally:

@@ -4,15 +4,24 @@
 metrics.jsonl stays free of clock times, so that a resumed or recompiled run writes it
 byte for byte as an uninterrupted one; the timing lives here instead. A run trained over
 several sessions then reports its whole training time (summary.json's wall_s is the sum),
-and a run stopped at a time limit still says how fast it went."""
+and a run stopped at a time limit still says how fast it went.
+
+A process that is killed (SIGKILL, a machine or session that ends) cannot write its line.
+So at every checkpoint it rewrites segment.open.json with its record up to that
+checkpoint, and removes it once its line is in segments.jsonl. The next --resume finds a
+left-over open record and appends it, marked "abandoned": its time up to the checkpoint
+it resumes from, which is what made that checkpoint. The steps it trained past that
+checkpoint were lost (and are trained again); their time is not on record."""
 
 import json
 import time
+import uuid
 from pathlib import Path
 
 from sacla_jax.checkpoint import write_text_atomic
 
 FILE = "segments.jsonl"
+OPEN = "segment.open.json"  # the record of the process that trains now, as of its last checkpoint
 FIELDS = ("from_step", "to_step", "wall_s", "finished")
 
 
@@ -68,13 +77,67 @@ def append_segment(run_dir: Path, segment: dict) -> list[dict]:
     return segments
 
 
+class SegmentClock:
+    """The segment of the training process that makes it: on record in segment.open.json
+    after every checkpoint, closed into segments.jsonl at the process's end."""
+
+    def __init__(self, run_dir: Path, from_step: int, num_runs: int, devices):
+        self.run_dir, self.from_step, self.num_runs, self.devices = Path(run_dir), from_step, num_runs, devices
+        self.started = time.perf_counter()
+        self.process = uuid.uuid4().hex  # tells this record from the others in segments.jsonl
+
+    def record(self, to_step: int, steady, finished: bool) -> dict:
+        wall = time.perf_counter() - self.started
+        segment = segment_record(self.from_step, to_step, wall, steady, self.num_runs, finished, self.devices)
+        return {**segment, "process": self.process}
+
+    def checkpointed(self, to_step: int, steady) -> None:
+        """After the checkpoint at `to_step`: the record should the process be killed from here on."""
+        write_text_atomic(self.run_dir / OPEN, json.dumps(self.record(to_step, steady, False), sort_keys=True) + "\n")
+
+    def close(self, to_step: int, steady, finished: bool) -> tuple[dict, list[dict]]:
+        """The final line into segments.jsonl, then the open record gone; (it, every line)."""
+        segment = self.record(to_step, steady, finished)
+        segments = append_segment(self.run_dir, segment)
+        (self.run_dir / OPEN).unlink(missing_ok=True)
+        return segment, segments
+
+
+def recover_abandoned(run_dir: Path) -> dict | None:
+    """Append the open record a killed process left behind (marked abandoned) and remove
+    it; return that record, or None when there is none. A record whose process got as far
+    as its line in segments.jsonl (killed between the two writes) is not counted twice."""
+    path = Path(run_dir) / OPEN
+    if not path.is_file():
+        return None
+    try:
+        segment = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise SegmentsError(f"{path}: not JSON ({err.msg}); delete it (it only records the time "
+                            "of a training process that did not end)") from None
+    missing = [f for f in FIELDS if not isinstance(segment, dict) or f not in segment]
+    if missing:
+        raise SegmentsError(f"{path}: lacks {', '.join(missing)}; delete it (it only records the time "
+                            "of a training process that did not end)")
+    segment = {**segment, "abandoned": True}
+    process = segment.get("process")
+    if process is None or not any(s.get("process") == process for s in read_segments(run_dir)):
+        append_segment(run_dir, segment)
+    path.unlink()
+    return segment
+
+
 def describe(segments: list[dict]) -> str:
     """E.g. '12.5 min in 2 training processes (resumed from checkpoints; the last at 4,205
-    run-steps/s after compile)', or '3.5 min (155 run-steps/s after compile)' for one."""
+    run-steps/s after compile)', or '3.5 min (155 run-steps/s after compile)' for one; a
+    killed process's segment (abandoned) is named as such."""
     minutes = f"{sum(s['wall_s'] for s in segments) / 60:.1f} min"
     rate = segments[-1].get("run_steps_per_s_after_first_chunk")
     rate_text = f"{rate:,.0f} run-steps/s after compile" if rate else ""
     if len(segments) == 1:
         return minutes + (f" ({rate_text})" if rate_text else "")
+    killed = sum(bool(s.get("abandoned")) for s in segments)
     resumed = f"{minutes} in {len(segments)} training processes (resumed from checkpoints"
+    if killed:
+        resumed += f"; {killed} killed, counted to {'its' if killed == 1 else 'their'} last checkpoint"
     return resumed + (f"; the last at {rate_text})" if rate_text else ")")

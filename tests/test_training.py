@@ -11,7 +11,7 @@ import pytest
 from sacla_jax.checkpoint import latest_step
 from sacla_jax.config import preset
 from sacla_jax.run import train
-from sacla_jax.segments import read_segments
+from sacla_jax.segments import describe, read_segments
 from sacla_jax.trainer import make_train, run_keys
 from tests.conftest import TINY
 
@@ -61,6 +61,7 @@ def test_run_directory_contents(tiny_run):
     assert segment["wall_s"] > 150 / segment["steps_per_s_after_first_chunk"]  # the first chunk took time too
     summary = json.loads((tiny_run / "summary.json").read_text())
     assert summary["wall_s"] == segment["wall_s"] and summary["segments"] == [segment]
+    assert not (tiny_run / "segment.open.json").exists()  # the process closed its record
 
 
 def test_first_learning_chunk_averages_only_the_steps_that_learned(tiny_run):
@@ -99,6 +100,61 @@ def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     summary = json.loads((copy / "summary.json").read_text())
     assert summary["wall_s"] == pytest.approx(first["wall_s"] + second["wall_s"])
     assert summary["segments"] == [first, second]
+
+
+def test_a_killed_processs_time_is_kept_up_to_its_last_checkpoint(tiny_run, tmp_path, monkeypatch):
+    # A process killed after its step-150 checkpoint (here: save_state fails at 300, which no
+    # finally-block can record either) never writes its line: its open record, rewritten at
+    # every checkpoint, is appended as abandoned by the next --resume, and then removed.
+    import sacla_jax.run as run_module
+    from sacla_jax.segments import OPEN
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    for name in ("checkpoints", "summary.json", "segments.jsonl"):
+        shutil.rmtree(copy / name) if name == "checkpoints" else (copy / name).unlink()
+    real_save = run_module.save_state
+
+    def save_then_die(folder, step, *args, **kwargs):
+        if step == 300:
+            raise OSError("killed")
+        return real_save(folder, step, *args, **kwargs)
+
+    monkeypatch.setattr(run_module, "save_state", save_then_die)
+    with pytest.raises(OSError, match="killed"):
+        train(None, copy, resume=True, **quiet)
+    assert not (copy / "segments.jsonl").exists()
+    left = json.loads((copy / OPEN).read_text())
+    assert (left["from_step"], left["to_step"], left["finished"]) == (0, 150, False) and left["wall_s"] > 0
+    monkeypatch.setattr(run_module, "save_state", real_save)
+    logged = []
+    train(None, copy, resume=True, progress=False, log=logged.append)
+    assert any("ended without closing its record" in line and "checkpoint, 150" in line for line in logged)
+    abandoned, resumed = read_segments(copy)
+    assert abandoned == {**left, "abandoned": True}
+    assert (resumed["from_step"], resumed["to_step"], resumed["finished"]) == (150, 300, True)
+    assert "abandoned" not in resumed and resumed["process"] != left["process"]
+    assert not (copy / OPEN).exists()
+    summary = json.loads((copy / "summary.json").read_text())
+    assert summary["wall_s"] == pytest.approx(abandoned["wall_s"] + resumed["wall_s"])
+    assert "in 2 training processes (resumed from checkpoints; 1 killed, counted to its last checkpoint" \
+        in describe(summary["segments"])
+    assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
+
+
+def test_an_open_record_already_closed_is_not_counted_twice(tmp_path):
+    # killed between its line in segments.jsonl and removing segment.open.json
+    from sacla_jax.segments import OPEN, SegmentsError, append_segment, recover_abandoned
+
+    line = {"from_step": 0, "to_step": 150, "wall_s": 9.0, "finished": False, "process": "p1"}
+    append_segment(tmp_path, line)
+    (tmp_path / OPEN).write_text(json.dumps(line))
+    assert recover_abandoned(tmp_path) == {**line, "abandoned": True}
+    assert read_segments(tmp_path) == [line] and not (tmp_path / OPEN).exists()
+    assert recover_abandoned(tmp_path) is None
+    (tmp_path / OPEN).write_text('{"from_step": 0')
+    with pytest.raises(SegmentsError, match=f"{OPEN}: not JSON .*delete it"):
+        recover_abandoned(tmp_path)
 
 
 @pytest.mark.parametrize("garbage", ["not json\n", '{"from_step": 0}\n'], ids=["not-json", "missing-fields"])

@@ -151,8 +151,10 @@ def started_at(lock: dict) -> float:
     second earlier); 0 when it has none or an unreadable one, which counts every checkpoint."""
     import calendar
 
+    from sacla_jax.run_lock import STARTED_FORMAT
+
     try:
-        return calendar.timegm(time.strptime(lock["started"], "%Y-%m-%dT%H:%M:%SZ")) - 1.0
+        return calendar.timegm(time.strptime(lock["started"], STARTED_FORMAT)) - 1.0
     except (KeyError, TypeError, ValueError):
         return 0.0
 

@@ -25,6 +25,7 @@ import socket
 import time
 from pathlib import Path
 
+STARTED_FORMAT = "%Y-%m-%dT%H:%M:%SZ"  # the lock content's "started", UTC (parts status reads it back)
 TRIES = 20  # LOCK_NB attempts, 25 ms apart: a `holder()` probe holds the lock for microseconds
 PAUSE_S = 0.025
 
@@ -123,7 +124,7 @@ def hold(run_dir: Path, error: type[Exception], role: str = "train", what: str |
         raise error(_refusal(Path(run_dir), path, holder(run_dir, role) or {}))
     try:
         me = {"pid": os.getpid(), "host": socket.gethostname(), "what": what or role,
-              "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+              "started": time.strftime(STARTED_FORMAT, time.gmtime())}
         os.ftruncate(fd, 0)  # a stale holder's content goes
         os.pwrite(fd, json.dumps(me).encode(), 0)
         yield path

@@ -105,7 +105,8 @@ def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str
                  (True, True): "split by method and by seed"}.get((by_method, by_seed), "split")
         how = f"in {len(inputs)} programs ({split}; joined with sacla-jax merge)"
         if summary:
-            return f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
+            return (f"training wall time {summary['wall_s'] / 60:.1f} min summed for {summary['runs']} runs {how}"
+                    + _untimed_parts(summary))
         return (f"training reached step {roa['step']:,} of {config['total_steps']:,} "
                 f"(not every part has a summary.json), {runs} runs {how}")
     if summary:
@@ -115,6 +116,16 @@ def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str
     took = f", after {describe(segments)} of training" if segments else ""
     return (f"training stopped at its time limit at step {roa['step']:,} of {config['total_steps']:,} "
             f"(no summary.json){took}; all {runs} runs in one program")
+
+
+def _untimed_parts(summary: dict) -> str:
+    """', a lower bound: ...' naming each part whose segments leave steps without a timing
+    record (its summed wall time leaves their time out), or ''."""
+    from sacla_jax.segments import untimed, untimed_text
+
+    missing = [f"{Path(part['path']).name}'s {untimed_text(gaps)}" for part in summary.get("parts", [])
+               if (gaps := untimed(part["summary"].get("segments", [])))]
+    return f", a lower bound: {'; '.join(missing)}" if missing else ""
 
 
 def _tables(env: str, roa: dict) -> list[str]:

@@ -127,17 +127,36 @@ def recover_abandoned(run_dir: Path) -> dict | None:
     return segment
 
 
+def untimed(segments: list[dict]) -> list[tuple[int, int]]:
+    """The step ranges, up to the last segment's end, that no segment covers: steps a process
+    trained and checkpointed without leaving a record (one killed before segment.open.json
+    existed, or a deleted line). The summed wall time then leaves their time out."""
+    gaps, covered = [], 0
+    for segment in sorted(segments, key=lambda s: s["from_step"]):
+        if segment["from_step"] > covered:
+            gaps.append((covered, int(segment["from_step"])))
+        covered = max(covered, int(segment["to_step"]))
+    return gaps
+
+
+def untimed_text(gaps: list[tuple[int, int]]) -> str:
+    """E.g. 'steps 0-80,000 have no timing record'."""
+    return "steps " + ", ".join(f"{a:,}-{b:,}" for a, b in gaps) + " have no timing record"
+
+
 def describe(segments: list[dict]) -> str:
     """E.g. '12.5 min in 2 training processes (resumed from checkpoints; the last at 4,205
     run-steps/s after compile)', or '3.5 min (155 run-steps/s after compile)' for one; a
-    killed process's segment (abandoned) is named as such."""
+    killed process's segment (abandoned) is named as such, and steps no segment covers too."""
     minutes = f"{sum(s['wall_s'] for s in segments) / 60:.1f} min"
     rate = segments[-1].get("run_steps_per_s_after_first_chunk")
     rate_text = f"{rate:,.0f} run-steps/s after compile" if rate else ""
+    gaps = untimed(segments)
+    gap_text = f"; {untimed_text(gaps)}, so this leaves their time out" if gaps else ""
     if len(segments) == 1:
-        return minutes + (f" ({rate_text})" if rate_text else "")
+        return minutes + (f" ({rate_text}{gap_text})" if rate_text else f" ({gap_text[2:]})" if gaps else "")
     killed = sum(bool(s.get("abandoned")) for s in segments)
     resumed = f"{minutes} in {len(segments)} training processes (resumed from checkpoints"
     if killed:
         resumed += f"; {killed} killed, counted to {'its' if killed == 1 else 'their'} last checkpoint"
-    return resumed + (f"; the last at {rate_text})" if rate_text else ")")
+    return resumed + (f"; the last at {rate_text}" if rate_text else "") + gap_text + ")"

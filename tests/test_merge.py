@@ -554,6 +554,20 @@ def test_paper_report_names_the_programs_of_a_merged_grid(tmp_path):
     assert "in 2 programs (split by seed, same methods; " in report(tmp_path / "by_seed")
 
 
+def test_paper_report_names_a_part_whose_time_is_not_all_on_record(tmp_path):
+    from experiments.paper import write_report
+
+    seg = lambda a, b: {"from_step": a, "to_step": b, "wall_s": 60.0, "finished": b == STEPS[-1]}
+    halves = [fake_run(tmp_path / "a", METHODS[:2]), fake_run(tmp_path / "b", METHODS[2:])]
+    for half, segments in zip(halves, ([seg(0, STEPS[-1])], [seg(100, STEPS[-1])]), strict=True):
+        summary = json.loads((half / "summary.json").read_text())
+        write_json_atomic(half / "summary.json", {**summary, "segments": segments})
+    merge_dirs(tmp_path / "merged", halves)
+    text = write_report("pendulum", tmp_path / "merged", tmp_path / "r.md", "cmd", "cpu")
+    assert "joined with sacla-jax merge), a lower bound: b's steps 0-100 have no timing record" in text
+    assert "a's steps" not in text
+
+
 def test_paper_report_says_where_the_arm_does_not_reach(tmp_path):
     from experiments.paper import write_report
 

@@ -402,7 +402,8 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
     def trained(part):  # where it trained, as summary.json's segments say
         run = part_run(runs, part)
         summary = json.loads((run / "summary.json").read_text())
-        segment = {"platform": "cpu", "devices": 2, "device_kind": "cpu", "wall_s": 60.0}
+        segment = {"platform": "cpu", "devices": 2, "device_kind": "cpu", "wall_s": 60.0, "from_step": 0,
+                   "to_step": summary["steps"], "finished": True}
         (run / "summary.json").write_text(json.dumps({**summary, "segments": [segment]}))
         return run
 

@@ -142,6 +142,24 @@ def test_a_killed_processs_time_is_kept_up_to_its_last_checkpoint(tiny_run, tmp_
     assert (copy / "metrics.jsonl").read_text() == (tiny_run / "metrics.jsonl").read_text()
 
 
+def test_steps_without_a_timing_record_are_named():
+    # a process killed before segment.open.json existed (part a1's first, 0 to 80,000) left
+    # no line: its summed wall time is then a lower bound, and describe says so
+    from sacla_jax.segments import untimed
+
+    seg = lambda a, b, **kw: {"from_step": a, "to_step": b, "wall_s": 60.0, "finished": b == 300, **kw}
+    whole = [seg(0, 100), seg(100, 200, abandoned=True), seg(150, 300)]  # resumed from an earlier checkpoint
+    assert untimed(whole) == [] and "timing record" not in describe(whole)
+    assert untimed([seg(100, 300)]) == [(0, 100)]
+    assert untimed([seg(200, 300), seg(0, 50)]) == [(50, 200)]  # in step order, not file order
+    assert untimed([seg(0, 50), seg(100, 200), seg(250, 300)]) == [(50, 100), (200, 250)]
+    text = describe([seg(80_000, 320_000, run_steps_per_s_after_first_chunk=83.4)])
+    assert text == "1.0 min (83 run-steps/s after compile; steps 0-80,000 have no timing record, " \
+                   "so this leaves their time out)"
+    assert describe([seg(0, 50), seg(100, 300)]).endswith(
+        "(resumed from checkpoints; steps 50-100 have no timing record, so this leaves their time out)")
+
+
 def test_an_open_record_already_closed_is_not_counted_twice(tmp_path):
     # killed between its line in segments.jsonl and removing segment.open.json
     from sacla_jax.segments import OPEN, SegmentsError, append_segment, recover_abandoned

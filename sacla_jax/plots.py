@@ -378,69 +378,88 @@ def plot_run(
     run_dir: Path, out_dir: Path | None = None, estimator: str = "wm_sample", log=None
 ) -> list[Path]:
     """Draw every figure the run directory has data for; return the PNG paths."""
-    run_dir = Path(run_dir)
-    out = Path(out_dir) if out_dir is not None else run_dir / "figures"
-    log = log or (lambda *a: None)
-    written: list[Path] = []
     from sacla_jax.config import ConfigError
 
+    run_dir = Path(run_dir)
+    out = Path(out_dir) if out_dir is not None else run_dir / "figures"
     result = read_json(run_dir / "roa.json", ConfigError, "RUN: ") if (run_dir / "roa.json").is_file() else None
     if result is not None and (why := points_mismatch(run_dir, result)):
         raise ConfigError(f"RUN: {why}")  # titles from one evaluation over points of another: refuse
     data = dict(np.load(run_dir / "roa_points.npz")) if (run_dir / "roa_points.npz").is_file() else None
-    stats = result["methods"] if result else {}
-
+    written: list[Path] = []
     if result is not None and data is not None:
-        env = result["env"]
-        first = _first_runs(data["run_method"])
-        est = estimator if f"lie_{estimator}" in data else next(
-            (e for e in ("wm_sample", "wm_mean", "true") if f"lie_{e}" in data), None
-        )
-        if est is not None:
-            seeds = data["run_seed"] if "run_seed" in data else None
-            titles = {m: _title(m, stats, f"roa_{est}", None if seeds is None else int(seeds[r]))
-                      for m, r in first.items()}
-            main_n = result["point_sets"].get("main", {}).get("n", len(data["points"]))
-            caption = (f"Each panel: the first seed of its method. Titles: ROA % ({est}) on the "
-                       f"{main_n:,} test points, mean $\\pm$ s.d. over {_seed_count(stats)}.")
-            if env == "pendulum":
-                lies = {m: data[f"lie_{est}"][r] for m, r in first.items()}
-                written.append(phase_plot(data["points"], lies, titles, out / "fig2_pendulum_phase.png", est,
-                                          caption))
-            elif env == "fetch_reach":
-                sfx = "_arrows" if f"lie_{est}_arrows" in data else ""
-                lies = {m: data[f"lie_{est}{sfx}"][r] for m, r in first.items()}
-                acts = {m: data[f"action{sfx}"][r] for m, r in first.items()}
-                goal = result["point_sets"].get("main", {}).get("goal")
-                path = out / "fig1_fetch_arrows.png"
-                caption = (f"Arrows: the action (x, y, z) at {len(data[f'points{sfx}']):,} points around the "
-                           f"goal, coloured by the sign of LV ({est}). " + caption)
-                written.append(arrow_plot_3d(data[f"points{sfx}"], acts, lies, titles, path, goal, caption))
-        if "surface_v_samples" in data:
-            for i, method in enumerate(data["surface_method"]):
-                surf = {k.removeprefix("surface_"): v[i] for k, v in data.items()
-                        if k.startswith("surface_") and k not in ("surface_method", "surface_run")}
-                path = out / f"fig4_value_surface_{_fname(str(method))}.png"
-                title = f"{method_label(str(method))}, N={surf['v_samples'].shape[1]}"
-                written.append(value_surface(surf, title, path))
-        if "lie_true" in data:
-            for wm_est in ("wm_sample", "wm_mean"):
-                if f"lie_{wm_est}" not in data:
-                    continue
-                methods = list(first)
-                runs_of = {m: [i for i, mm in enumerate(data["run_method"]) if mm == m] for m in methods}
-                wm_l = {m: data[f"lie_{wm_est}"][runs_of[m]] for m in methods}
-                tr_l = {m: data["lie_true"][runs_of[m]] for m in methods}
-                titles = {m: method_label(m) for m in methods}
-                path = out / f"fig5_lie_{wm_est}_vs_true.png"
-                written.append(lie_scatter(wm_l, tr_l, titles, path, wm_est, _true_lie_caption(result)))
-
-    rows = read_metrics(run_dir / "metrics.jsonl")
-    keys = sorted({k for r in rows for k in r if k.startswith(("roa_", "sublevel_"))})
-    for key in keys:
-        path = roa_curves(rows, key, out / f"fig3_curve_{_fname(key)}.png")
-        if path is not None:
-            written.append(path)
+        written += _point_figures(result, data, out, estimator)
+        written += _surface_figures(data, out)
+        written += _lie_figures(result, data, out)
+    written += _curve_figures(read_metrics(run_dir / "metrics.jsonl"), out)
     for path in written:
-        log(f"wrote {path}")
+        (log or (lambda *a: None))(f"wrote {path}")
     return written
+
+
+def _point_figures(result: dict, data: dict, out: Path, estimator: str) -> list[Path]:
+    """Fig. 2 (pendulum phase plot) or Fig. 1 (Fetch arrows), by the first seed of each method;
+    the requested estimator's LV, else the first one the evaluation has."""
+    first = _first_runs(data["run_method"])
+    est = estimator if f"lie_{estimator}" in data else next(
+        (e for e in ("wm_sample", "wm_mean", "true") if f"lie_{e}" in data), None
+    )
+    if est is None:
+        return []
+    stats = result["methods"]
+    seeds = data["run_seed"] if "run_seed" in data else None
+    titles = {m: _title(m, stats, f"roa_{est}", None if seeds is None else int(seeds[r])) for m, r in first.items()}
+    main_n = result["point_sets"].get("main", {}).get("n", len(data["points"]))
+    caption = (f"Each panel: the first seed of its method. Titles: ROA % ({est}) on the "
+               f"{main_n:,} test points, mean $\\pm$ s.d. over {_seed_count(stats)}.")
+    if result["env"] == "pendulum":
+        lies = {m: data[f"lie_{est}"][r] for m, r in first.items()}
+        return [phase_plot(data["points"], lies, titles, out / "fig2_pendulum_phase.png", est, caption)]
+    if result["env"] == "fetch_reach":
+        sfx = "_arrows" if f"lie_{est}_arrows" in data else ""
+        lies = {m: data[f"lie_{est}{sfx}"][r] for m, r in first.items()}
+        acts = {m: data[f"action{sfx}"][r] for m, r in first.items()}
+        goal = result["point_sets"].get("main", {}).get("goal")
+        caption = (f"Arrows: the action (x, y, z) at {len(data[f'points{sfx}']):,} points around the "
+                   f"goal, coloured by the sign of LV ({est}). " + caption)
+        return [arrow_plot_3d(data[f"points{sfx}"], acts, lies, titles, out / "fig1_fetch_arrows.png", goal,
+                              caption)]
+    return []
+
+
+def _surface_figures(data: dict, out: Path) -> list[Path]:
+    """Fig. 4, one per evaluated episode (a method's first seed)."""
+    if "surface_v_samples" not in data:
+        return []
+    written = []
+    for i, method in enumerate(data["surface_method"]):
+        surf = {k.removeprefix("surface_"): v[i] for k, v in data.items()
+                if k.startswith("surface_") and k not in ("surface_method", "surface_run")}
+        title = f"{method_label(str(method))}, N={surf['v_samples'].shape[1]}"
+        written.append(value_surface(surf, title, out / f"fig4_value_surface_{_fname(str(method))}.png"))
+    return written
+
+
+def _lie_figures(result: dict, data: dict, out: Path) -> list[Path]:
+    """Fig. 5: each WM estimator's LV against the true one, every run of each method."""
+    if "lie_true" not in data:
+        return []
+    methods = list(_first_runs(data["run_method"]))
+    runs_of = {m: [i for i, mm in enumerate(data["run_method"]) if mm == m] for m in methods}
+    titles = {m: method_label(m) for m in methods}
+    written = []
+    for wm_est in ("wm_sample", "wm_mean"):
+        if f"lie_{wm_est}" not in data:
+            continue
+        wm_l = {m: data[f"lie_{wm_est}"][runs_of[m]] for m in methods}
+        tr_l = {m: data["lie_true"][runs_of[m]] for m in methods}
+        path = out / f"fig5_lie_{wm_est}_vs_true.png"
+        written.append(lie_scatter(wm_l, tr_l, titles, path, wm_est, _true_lie_caption(result)))
+    return written
+
+
+def _curve_figures(rows: list[dict], out: Path) -> list[Path]:
+    """Fig. 3, one per ROA or sublevel key logged in training (metrics.jsonl)."""
+    keys = sorted({k for r in rows for k in r if k.startswith(("roa_", "sublevel_"))})
+    paths = [roa_curves(rows, key, out / f"fig3_curve_{_fname(key)}.png") for key in keys]
+    return [p for p in paths if p is not None]

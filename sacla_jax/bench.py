@@ -171,15 +171,36 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
     }
 
 
-def main(argv=None) -> int:
+def _counts(text: str) -> tuple[int, ...]:
+    """A comma-separated list of positive integers (--runs, --env-batches)."""
+    try:
+        counts = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give one or more counts of at least 1")
+    return counts
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer of at least 1")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--envs", default="pendulum,fetch_reach")
-    parser.add_argument("--runs", default="1,20")
-    parser.add_argument("--env-batches", default="1,16,64,256")
-    parser.add_argument("--chunk", type=int, default=200, help="steps per timed chunk")
-    parser.add_argument("--chunks", type=int, default=5, help="timed chunks (median reported)")
+    parser.add_argument("--runs", type=_counts, default="1,20")
+    parser.add_argument("--env-batches", type=_counts, default="1,16,64,256")
+    parser.add_argument("--chunk", type=_positive, default=200, help="steps per timed chunk")
+    parser.add_argument("--chunks", type=_positive, default=5, help="timed chunks (median reported)")
     parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
     parser.add_argument("--skip-env", action="store_true")
     parser.add_argument(
@@ -191,9 +212,52 @@ def main(argv=None) -> int:
         help="compute dtype of the actor and critics (config sac_dtype; bfloat16 changes the numerics)",
     )
     parser.add_argument("--json", default=None, help="also write the rows to this file")
-    args = parser.parse_args(argv)
-    jax.config.update("jax_default_matmul_precision", args.precision)
+    return parser
+
+
+def _env_rows(names: list[str], batches: tuple[int, ...]) -> list[dict]:
+    """The env step alone, per batch size: printed as a table, returned as rows."""
+    print("\n| env | batch | env steps/s | compile s |\n| --- | ---: | ---: | ---: |")
+    rows = []
+    for name in names:
+        for row in bench_env(name, batches):
+            rows.append(row)
+            print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
+    return rows
+
+
+def _train_rows(names: list[str], args, peak: float) -> list[dict]:
+    """The whole training step, per env and run count: printed as a table, returned as rows."""
+    print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
+          "| step MB | peak MB | buffer | spread |\n| --- " + "| ---: " * 12 + "|")
+    rows = []
+    for name in names:
+        for num_runs in args.runs:
+            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype)
+            rows.append(row)
+            print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
+                  f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
+                  f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
+                  f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "
+                  f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} | {row['chunk_spread']:.1%} |",
+                  flush=True)
+    for row in rows:
+        if row["chunk_spread"] > SPREAD_WARN:
+            print(f"- {row['env']}, {row['runs']} runs: the timed chunks spread {row['chunk_spread']:.0%} "
+                  "(slowest - fastest, of the median): something disturbed it partway; repeat the row")
+        if row["compiler_options"]:
+            print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/xla_flags.py)")
+    return rows
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     names = [n for n in args.envs.split(",") if n]
+    unknown = sorted(set(names) - set(envs.ENV_NAMES))
+    if unknown or not names:
+        _parser().error(f"--envs: unknown env(s) {', '.join(unknown) or '(none given)'}; "
+                        f"choose from {', '.join(envs.ENV_NAMES)}")
+    jax.config.update("jax_default_matmul_precision", args.precision)
     device = jax.devices()[0]
     print(f"# sacla-jax bench on {device.platform}: {device.device_kind}, {len(jax.devices())} device(s), "
           f"{platform.processor() or platform.machine()}, matmul precision {args.precision}, "
@@ -201,39 +265,13 @@ def main(argv=None) -> int:
     peak = matmul_peak_flops()
     print(f"measured float32 matmul peak: {peak / 1e9:,.0f} GFLOP/s per device")
     out = {"device": device.device_kind, "platform": device.platform, "matmul_peak_gflops": peak / 1e9}
-
     if not args.skip_env:
-        print("\n| env | batch | env steps/s | compile s |\n| --- | ---: | ---: | ---: |")
-        out["env"] = []
-        for name in names:
-            for row in bench_env(name, tuple(int(b) for b in args.env_batches.split(","))):
-                out["env"].append(row)
-                print(f"| {name} | {row['batch']} | {row['steps_per_s']:,.0f} | {row['compile_s']:.1f} |")
-
-    print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
-          "| step MB | peak MB | buffer | spread |\n| --- " + "| ---: " * 12 + "|")
-    out["train"] = []
-    for name in names:
-        for num_runs in (int(r) for r in args.runs.split(",")):
-            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype)
-            out["train"].append(row)
-            print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
-                  f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
-                  f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
-                  f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "
-                  f"{row['peak_memory_mb']:,.0f} | {row['buffer_capacity']:,} | {row['chunk_spread']:.1%} |",
-                  flush=True)
-    for row in out["train"]:
-        if row["chunk_spread"] > SPREAD_WARN:
-            print(f"- {row['env']}, {row['runs']} runs: the timed chunks spread {row['chunk_spread']:.0%} "
-                  "(slowest - fastest, of the median): something disturbed it partway; repeat the row")
-        if row["compiler_options"]:
-            print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/xla_flags.py)")
+        out["env"] = _env_rows(names, args.env_batches)
+    out["train"] = _train_rows(names, args, peak)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

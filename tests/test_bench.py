@@ -47,3 +47,27 @@ def test_chunk_spread_flags_a_row_disturbed_partway():
     disturbed = [1.00, 1.02, 3.00, 1.01, 1.00]
     assert chunk_spread(disturbed) == pytest.approx(2.0 / 1.01)
     assert chunk_spread(disturbed) > SPREAD_WARN
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--runs", "1,x"], "argument --runs: '1,x' is not a comma-separated list of integers"),
+    (["--runs", "0"], "give one or more counts of at least 1"),
+    (["--env-batches", ""], "give one or more counts of at least 1"),
+    (["--chunks", "0"], "'0' is not an integer of at least 1"),
+    (["--chunk", "ten"], "'ten' is not an integer of at least 1"),
+    (["--envs", "pendulum,cartpole"], "--envs: unknown env(s) cartpole; choose from pendulum, fetch_reach"),
+])
+def test_bad_arguments_stop_before_anything_is_compiled(argv, message, capsys):
+    from sacla_jax.bench import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_good_counts_parse():
+    from sacla_jax.bench import _parser
+
+    args = _parser().parse_args(["--runs", "1, 20,320", "--chunks", "3"])
+    assert args.runs == (1, 20, 320) and args.chunks == 3 and args.env_batches == (1, 16, 64, 256)

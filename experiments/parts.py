@@ -267,6 +267,36 @@ def complete_seeds(parts: list[Part], archive: Path = ARCHIVE) -> list[Part]:
     return done
 
 
+def time_left(parts: list[Part], states: list[str], runs: Path = RUNS, archive: Path = ARCHIVE) -> str:
+    """'about 13:05 h of training left for 7 parts, at the 2:14 h (median) of the 3 archived
+    parts with their whole time on record'; '' when no archived part has it, or none is left."""
+    import statistics
+
+    from sacla_jax.checkpoint import latest_step, read_json
+    from sacla_jax.config import ConfigError
+    from sacla_jax.segments import untimed
+
+    hours = []
+    for part, what in zip(parts, states, strict=True):
+        if what == "archived":
+            summary = read_json(archive / part.config.env / part.name / "summary.json", ConfigError, "archive: ")
+            if summary.get("segments") and not untimed(summary["segments"]):
+                hours.append(summary["wall_s"] / 3600)
+    left = [(part, what) for part, what in zip(parts, states, strict=True) if what != "archived"]
+    if not hours or not left:
+        return ""
+    per_part = statistics.median(hours)
+    todo = 0.0  # parts of a part still to train; an evaluated one trains no more
+    for part, what in left:
+        if what in ("new", "training", "running"):
+            done = latest_step(runs / part.config.env / part.name / "checkpoints") or 0
+            todo += max(part.config.total_steps - done, 0) / part.config.total_steps
+    clock = lambda h: f"{round(h * 60) // 60}:{round(h * 60) % 60:02d} h"
+    return (f"about {clock(todo * per_part)} of training left for {len(left)} part{'s' * (len(left) > 1)}, "
+            f"at the {clock(per_part)} (median) of the {len(hours)} archived part{'s' * (len(hours) > 1)} "
+            "with their whole time on record")
+
+
 def _start_detached(argv: list[str], log: Path) -> int:
     """Start `argv` in its own session at nice 19, output to `log`; return its pid."""
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -290,6 +320,8 @@ def _status(args, parts: list[Part]) -> None:
     done = complete_seeds(parts, args.archive)
     print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
           f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
+    if left := time_left(parts, states, args.runs, args.archive):
+        print(left)
     if found is None and any(what not in ("archived", "running") for what in states):
         # a chain ends with the session that started it, so the next one finds none
         print(f"no chain runs: `make part ENV={args.env}` (`next --start --chain`) takes the parts on "

@@ -392,6 +392,33 @@ def test_status_gives_a_running_parts_pace_from_its_checkpoints(tmp_path, lock_h
                                                     "(checkpoint 110)")
 
 
+def test_time_left_from_the_archived_parts_with_their_whole_time_on_record(tmp_path):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    plan = P.plan(GRID)  # a0, b0, a1, b1 of 300 steps
+
+    def archived(part, hours, from_step=0):
+        run = part_run(runs, part)
+        summary = json.loads((run / "summary.json").read_text())
+        segment = {"from_step": from_step, "to_step": 300, "wall_s": hours * 3600, "finished": True}
+        (run / "summary.json").write_text(json.dumps({**summary, "wall_s": hours * 3600, "segments": [segment]}))
+        P.archive_part(run, plan, archive)
+
+    states = lambda: [P.state(part, runs, archive)[0] for part in plan]
+    assert P.time_left(plan, states(), runs, archive) == ""  # nothing archived: no pace known
+    archived(plan[0], 2.0)
+    archived(plan[1], 3.0)
+    archived(plan[2], 0.5, from_step=200)  # its first process left no record: not a part's time
+    (runs / "pendulum" / "b1" / "checkpoints" / "100").mkdir(parents=True)  # a third of b1 trained
+    assert states() == ["archived"] * 3 + ["new"]
+    assert P.time_left(plan, states(), runs, archive) == (
+        "about 1:40 h of training left for 1 part, at the 2:30 h (median) of the 2 archived parts "
+        "with their whole time on record")
+    assert P.time_left(plan, ["archived"] * 3 + ["evaluate"], runs, archive).startswith("about 0:00 h")
+    shutil.rmtree(runs / "pendulum" / "b1")
+    archived(plan[3], 2.0)
+    assert states() == ["archived"] * 4 and P.time_left(plan, states(), runs, archive) == ""  # none left
+
+
 def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_archived(tmp_path, capsys):
     import argparse
 

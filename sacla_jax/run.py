@@ -27,7 +27,7 @@ import numpy as np
 from sacla_jax.checkpoint import latest_step, read_json, restore_state, save_state, write_json_atomic, write_text_atomic
 from sacla_jax.config import Config, ConfigError
 from sacla_jax.run_lock import hold
-from sacla_jax.segments import SegmentClock, SegmentsError, describe, read_segments, recover_abandoned
+from sacla_jax.segments import SegmentClock, SegmentsError, describe, read_segments, recover_abandoned, untimed
 from sacla_jax.trainer import make_train, run_keys, summarize_chunk
 
 
@@ -332,7 +332,8 @@ def _train_locked(config, out, resume, overwrite, progress, log, tensorboard) ->
         return {**summary, "interrupted": True}
     write_json_atomic(out / "summary.json", summary)
     log(f"done: {step} steps x {len(runs)} run(s) in {_hms(wall)} ({_segment_line(segment)}"
-        + (f"; {describe(segments)} in all" if len(segments) > 1 else "") + f"); run directory {out}")
+        + (f"; {describe(segments)} in all" if len(segments) > 1 or untimed(segments) else "")
+        + f"); run directory {out}")
     return summary
 
 

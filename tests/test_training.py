@@ -102,6 +102,20 @@ def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     assert summary["segments"] == [first, second]
 
 
+def test_steps_without_a_record_are_named_when_training_ends(tiny_run, tmp_path):
+    # part a1's case: the process that trained 0-150 left no line (killed before
+    # segment.open.json existed); the resumed one's last line says what its time leaves out
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_run, copy)
+    for name in ("summary.json", "segments.jsonl"):
+        (copy / name).unlink()
+    shutil.rmtree(copy / "checkpoints" / "300")
+    logged = []
+    train(None, copy, resume=True, progress=False, log=logged.append)
+    done = [line for line in logged if line.startswith("done: ")]
+    assert len(done) == 1 and "steps 0-150 have no timing record, so this leaves their time out" in done[0]
+
+
 def test_a_killed_processs_time_is_kept_up_to_its_last_checkpoint(tiny_run, tmp_path, monkeypatch):
     # A process killed after its step-150 checkpoint (here: save_state fails at 300, which no
     # finally-block can record either) never writes its line: its open record, rewritten at

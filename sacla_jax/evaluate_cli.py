@@ -29,6 +29,12 @@ SURFACE_PREFIX = "surface_"
 
 
 def register(sub) -> None:
+    """The `evaluate` and `plot` subcommands."""
+    _register_evaluate(sub)
+    _register_plot(sub)
+
+
+def _register_evaluate(sub) -> None:
     p = sub.add_parser(
         "evaluate",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -68,6 +74,8 @@ def register(sub) -> None:
     p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
     p.set_defaults(func=cmd_evaluate)
 
+
+def _register_plot(sub) -> None:
     q = sub.add_parser(
         "plot",
         help="draw the paper's figures from RUN/roa.json -> RUN/figures/",

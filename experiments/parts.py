@@ -142,8 +142,13 @@ def pace(run: Path, part: Part, since: float = 0.0) -> str:
         return ""
     (s0, t0), (s1, t1) = written[-2:]
     rate = (s1 - s0) / (t1 - t0)
-    left = max(part.config.total_steps - s1, 0) / rate
-    return f", {rate:.0f} steps/s, about {int(left // 3600)}:{int(left % 3600 // 60):02d} h left"
+    return f", {rate:.0f} steps/s, about {_clock(max(part.config.total_steps - s1, 0) / rate)} left"
+
+
+def _clock(seconds: float) -> str:
+    """'1:33 h', to the nearest minute."""
+    minutes = round(seconds / 60)
+    return f"{minutes // 60}:{minutes % 60:02d} h"
 
 
 def started_at(lock: dict) -> float:
@@ -291,9 +296,8 @@ def time_left(parts: list[Part], states: list[str], runs: Path = RUNS, archive: 
         if what in ("new", "training", "running"):
             done = latest_step(runs / part.config.env / part.name / "checkpoints") or 0
             todo += max(part.config.total_steps - done, 0) / part.config.total_steps
-    clock = lambda h: f"{round(h * 60) // 60}:{round(h * 60) % 60:02d} h"
-    return (f"about {clock(todo * per_part)} of training left for {len(left)} part{'s' * (len(left) > 1)}, "
-            f"at the {clock(per_part)} (median) of the {len(hours)} archived part{'s' * (len(hours) > 1)} "
+    return (f"about {_clock(todo * per_part * 3600)} of training left for {len(left)} part{'s' * (len(left) > 1)}, "
+            f"at the {_clock(per_part * 3600)} (median) of the {len(hours)} archived part{'s' * (len(hours) > 1)} "
             "with their whole time on record")
 
 

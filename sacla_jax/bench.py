@@ -251,11 +251,12 @@ def _train_rows(names: list[str], args, peak: float) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     names = [n for n in args.envs.split(",") if n]
     unknown = sorted(set(names) - set(envs.ENV_NAMES))
     if unknown or not names:
-        _parser().error(f"--envs: unknown env(s) {', '.join(unknown) or '(none given)'}; "
+        parser.error(f"--envs: unknown env(s) {', '.join(unknown) or '(none given)'}; "
                         f"choose from {', '.join(envs.ENV_NAMES)}")
     jax.config.update("jax_default_matmul_precision", args.precision)
     device = jax.devices()[0]

@@ -150,13 +150,14 @@ def describe(segments: list[dict]) -> str:
     killed process's segment (abandoned) is named as such, and steps no segment covers too."""
     minutes = f"{sum(s['wall_s'] for s in segments) / 60:.1f} min"
     rate = segments[-1].get("run_steps_per_s_after_first_chunk")
-    rate_text = f"{rate:,.0f} run-steps/s after compile" if rate else ""
-    gaps = untimed(segments)
-    gap_text = f"; {untimed_text(gaps)}, so this leaves their time out" if gaps else ""
-    if len(segments) == 1:
-        return minutes + (f" ({rate_text}{gap_text})" if rate_text else f" ({gap_text[2:]})" if gaps else "")
-    killed = sum(bool(s.get("abandoned")) for s in segments)
-    resumed = f"{minutes} in {len(segments)} training processes (resumed from checkpoints"
-    if killed:
-        resumed += f"; {killed} killed, counted to {'its' if killed == 1 else 'their'} last checkpoint"
-    return resumed + (f"; the last at {rate_text}" if rate_text else "") + gap_text + ")"
+    notes = []
+    if len(segments) > 1:
+        minutes += f" in {len(segments)} training processes"
+        notes.append("resumed from checkpoints")
+        if killed := sum(bool(s.get("abandoned")) for s in segments):
+            notes.append(f"{killed} killed, counted to {'its' if killed == 1 else 'their'} last checkpoint")
+    if rate:
+        notes.append(("the last at " if len(segments) > 1 else "") + f"{rate:,.0f} run-steps/s after compile")
+    if gaps := untimed(segments):
+        notes.append(f"{untimed_text(gaps)}, so this leaves their time out")
+    return minutes + (f" ({'; '.join(notes)})" if notes else "")

@@ -291,8 +291,10 @@ def _check_sweep(sweep) -> None:
         field, values = item
         if field not in SWEEPABLE:
             raise ConfigError(f"sweep: {field!r} cannot be swept; sweepable: {', '.join(SWEEPABLE)}")
-        if field in seen or not values:
-            raise ConfigError(f"sweep: {field!r} given twice or with no values")
+        if field in seen:
+            raise ConfigError(f"sweep: {field!r} given twice; list all its values once, e.g. {field}=V1,V2")
+        if not values:
+            raise ConfigError(f"sweep: {field!r} has no values, e.g. {field}=V1,V2")
         seen.add(field)
         repeated = sorted({v for v in values if list(values).count(v) > 1})
         if repeated:  # the same runs twice, under the same label

@@ -29,7 +29,7 @@ def test_sweep_is_a_grid_of_runs_with_per_run_leaves():
     [
         ((("beta", (0.1,)),), "'beta' cannot be swept"),
         ((("tau", (0.0,)),), "sweep tau: must lie in"),
-        ((("nlf_lr", ()),), "no values"),
+        ((("nlf_lr", ()),), "has no values"),
         ((("nlf_lr", (1e-3,)), ("nlf_lr", (1e-4,))), "given twice"),
         ("nlf_lr=1e-3", "sweep: need"),
     ],

@@ -207,9 +207,10 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def points_mismatch(run_dir: Path, roa: dict, points: bytes | None = None) -> str | None:
+def points_mismatch(run_dir: Path, roa: dict, points: bytes | None = None, again: str | None = None) -> str | None:
     """Why roa.json and roa_points.npz of `run_dir` are not one evaluation's, or None.
-    `points`: the npz's bytes, when the caller has read them (and keeps what was checked).
+    `points`: the npz's bytes, when the caller has read them (and keeps what was checked);
+    `again`: the command that writes the pair anew (default `sacla-jax evaluate RUN_DIR`).
 
     evaluate writes the npz, then roa.json naming the npz by its digest: a process killed
     between the two renames leaves a new npz beside an old roa.json, and this says so.
@@ -223,7 +224,7 @@ def points_mismatch(run_dir: Path, roa: dict, points: bytes | None = None) -> st
     if want is None or points is None or hashlib.sha256(points).hexdigest() == want:
         return None
     return (f"{npz} is not the one {Path(run_dir) / 'roa.json'} was written with (an evaluation "
-            f"stopped between the two files?); run `sacla-jax evaluate {run_dir}` again")
+            f"stopped between the two files?); run `{again or f'sacla-jax evaluate {run_dir}'}` again")
 
 
 def write_npz_atomic(path: Path, arrays: dict) -> None:

@@ -39,7 +39,9 @@ def _register_evaluate(sub) -> None:
         "evaluate",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sacla-jax evaluate runs/paper\n"
-        "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n",
+        "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n"
+        "  sacla-jax evaluate runs/paper --eq-radius 1e-3 --out runs/paper/eval_eq1mm   # keeps RUN/roa.json\n"
+        "  sacla-jax plot runs/paper --evaluation runs/paper/eval_eq1mm\n",
         help="ROA %% of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
     )
     p.add_argument(
@@ -72,6 +74,11 @@ def _register_evaluate(sub) -> None:
     p.add_argument("--surface-samples", type=int, default=100, help="WM draws per step for Fig. 4")
     p.add_argument("--surface-steps", type=int, default=None, help="episode steps for Fig. 4 (default 100)")
     p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR",
+        help="write roa.json and roa_points.npz into DIR (created) instead of RUN, so an evaluation "
+        "with other settings leaves RUN's own in place (default RUN, whose earlier evaluation it replaces)",
+    )
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -83,7 +90,13 @@ def _register_plot(sub) -> None:
         epilog="examples:\n  sacla-jax plot runs/paper\n  sacla-jax plot runs/paper --out figs --estimator wm_mean\n",
     )
     q.add_argument("run", type=Path, help="run directory (run `sacla-jax evaluate RUN` first)")
-    q.add_argument("--out", type=Path, default=None, help="figure folder (default RUN/figures)")
+    q.add_argument(
+        "--evaluation", type=Path, default=None, metavar="DIR",
+        help="the folder of `sacla-jax evaluate RUN --out DIR` to draw from (default RUN); the "
+        "training curves still come from RUN/metrics.jsonl",
+    )
+    q.add_argument("--out", type=Path, default=None, help="figure folder (default EVALUATION/figures, "
+                   "so RUN/figures without --evaluation)")
     q.add_argument(
         "--estimator", default="wm_sample", help="estimator that colours Fig. 1 and 2 (default wm_sample)"
     )
@@ -123,12 +136,37 @@ def validate_args(args) -> tuple[str, ...]:
         raise ConfigError(f"--eq-radius: must be a finite distance >= 0, got {args.eq_radius}")
     _positive_int("--surface-samples", args.surface_samples)
     _positive_int("--surface-steps", args.surface_steps)
+    if args.out is not None:
+        check_evaluation_dir(run, args.out, "--out")
     if args.checkpoint is not None:
         steps = checkpoint_steps(run)
         if args.checkpoint not in steps:
             have = ", ".join(map(str, steps)) or "none"
             raise ConfigError(f"--checkpoint: no checkpoint at step {args.checkpoint} in {run}; have: {have}")
     return estimators
+
+
+def check_evaluation_dir(run: Path, where: Path, flag: str) -> None:
+    """An evaluation folder of RUN's other than RUN itself must not be a run directory: an
+    evaluation of one run's policies written into another's would pass for that run's."""
+    if where.exists() and not where.is_dir():
+        raise ConfigError(f"{flag}: {where} is a file, not a folder")
+    if where.resolve() != run.resolve() and (where / "config.json").exists():
+        raise ConfigError(f"{flag}: {where} is another run directory (it has config.json); give a folder "
+                          f"of its own for this evaluation of {run}, or leave out {flag}")
+
+
+def check_evaluation_of(run: Path, where: Path) -> None:
+    """roa.json in `where` evaluated RUN's runs (the rows of runs.json), not another grid's."""
+    from sacla_jax.checkpoint import read_json
+
+    runs = read_json(run / "runs.json", ConfigError, "RUN: ")
+    rows = read_json(where / "roa.json", ConfigError, "--evaluation: ").get("runs", [])
+    theirs = [{k: row.get(k) for k in mine} for row, mine in zip(rows, runs, strict=False)]
+    if len(rows) != len(runs) or theirs != runs:
+        raise ConfigError(f"--evaluation: {where / 'roa.json'} evaluated other runs than {run / 'runs.json'} "
+                          f"lists (it names {len(rows)} run(s), RUN has {len(runs)}); plot it with the run "
+                          "directory it was made from")
 
 
 def checkpoint_steps(run: Path) -> list[int]:
@@ -325,22 +363,24 @@ def evaluate_run(
     surface_samples: int = 100,
     surface_steps: int | None = None,
     surface: bool = True,
+    out_dir: Path | None = None,
     log=print,
 ) -> dict:
-    """Evaluate every run of `run_dir`; write roa.json and roa_points.npz; return roa.json.
-    One evaluation of a directory at a time (its evaluate lock, run_lock); training may go on."""
+    """Evaluate every run of `run_dir`; write roa.json and roa_points.npz into `out_dir`
+    (default `run_dir`); return roa.json. One evaluation of a directory at a time (its
+    evaluate lock, run_lock), whatever its `out_dir`; training may go on."""
     from sacla_jax.run import RunDirError
     from sacla_jax.run_lock import hold
 
     settings = dict(points_per_axis=points_per_axis, box=box, estimators=estimators, checkpoint=checkpoint,
                     num_samples=num_samples, seed=seed, eq_radius=eq_radius, surface_samples=surface_samples,
-                    surface_steps=surface_steps, surface=surface, log=log)
+                    surface_steps=surface_steps, surface=surface, out_dir=out_dir, log=log)
     with hold(run_dir, RunDirError, role="evaluate"):
         return _evaluate_run_locked(Path(run_dir), **settings)
 
 
 def _evaluate_run_locked(run_dir: Path, points_per_axis, box, estimators, checkpoint, num_samples, seed,
-                         eq_radius, surface_samples, surface_steps, surface, log) -> dict:
+                         eq_radius, surface_samples, surface_steps, surface, out_dir, log) -> dict:
     import jax
 
     from sacla_jax import roa
@@ -381,9 +421,11 @@ def _evaluate_run_locked(run_dir: Path, points_per_axis, box, estimators, checkp
     arrays["run_method"] = np.array([r["method"] for r in runs])
     arrays["run_seed"] = np.array([r["seed"] for r in runs])
     result = _roa_json(run_dir, config.env, step, estimators, num_samples, seed, eq_radius, point_sets, rows)
-    write_npz_atomic(run_dir / "roa_points.npz", arrays)
-    result["points_sha256"] = file_sha256(run_dir / "roa_points.npz")  # the pair is one evaluation
-    write_json_atomic(run_dir / "roa.json", result)
+    out = run_dir if out_dir is None else Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz_atomic(out / "roa_points.npz", arrays)
+    result["points_sha256"] = file_sha256(out / "roa_points.npz")  # the pair is one evaluation
+    write_json_atomic(out / "roa.json", result)
     return result
 
 
@@ -424,10 +466,12 @@ def cmd_evaluate(args) -> int:
         surface_samples=args.surface_samples,
         surface_steps=args.surface_steps,
         surface=not args.no_surface,
+        out_dir=args.out,
         log=lambda *a: print(*a, file=sys.stderr),
     )
     print(format_table(result))
-    print(f"wrote {Path(args.run) / 'roa.json'} and {Path(args.run) / 'roa_points.npz'}")
+    out = args.out or Path(args.run)
+    print(f"wrote {out / 'roa.json'} and {out / 'roa_points.npz'}")
     return 0
 
 
@@ -440,7 +484,13 @@ def cmd_plot(args) -> int:
         raise ConfigError(f"RUN: {run} has no runs.json, so it is not a run directory")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"--estimator: {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
-    paths = plots.plot_run(run, args.out, estimator=args.estimator, log=print)
+    if args.evaluation is not None:
+        if not (args.evaluation / "roa.json").is_file():
+            raise ConfigError(f"--evaluation: {args.evaluation} has no roa.json; write one with "
+                              f"`sacla-jax evaluate {run} --out {args.evaluation}`")
+        check_evaluation_dir(run, args.evaluation, "--evaluation")
+        check_evaluation_of(run, args.evaluation)
+    paths = plots.plot_run(run, args.out, estimator=args.estimator, log=print, evaluation_dir=args.evaluation)
     if not paths:
         raise ConfigError(
             f"RUN: nothing to plot in {run}: no roa.json and no roa_* rows in metrics.jsonl; "

@@ -375,17 +375,24 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def plot_run(
-    run_dir: Path, out_dir: Path | None = None, estimator: str = "wm_sample", log=None
+    run_dir: Path, out_dir: Path | None = None, estimator: str = "wm_sample", log=None,
+    evaluation_dir: Path | None = None,
 ) -> list[Path]:
-    """Draw every figure the run directory has data for; return the PNG paths."""
+    """Draw every figure the run directory has data for; return the PNG paths. The point
+    figures come from `evaluation_dir`'s roa.json and roa_points.npz (default `run_dir`),
+    the training curves from `run_dir`'s metrics.jsonl; `out_dir` defaults to
+    `evaluation_dir`/figures."""
     from sacla_jax.config import ConfigError
 
     run_dir = Path(run_dir)
-    out = Path(out_dir) if out_dir is not None else run_dir / "figures"
-    result = read_json(run_dir / "roa.json", ConfigError, "RUN: ") if (run_dir / "roa.json").is_file() else None
-    if result is not None and (why := points_mismatch(run_dir, result)):
-        raise ConfigError(f"RUN: {why}")  # titles from one evaluation over points of another: refuse
-    data = dict(np.load(run_dir / "roa_points.npz")) if (run_dir / "roa_points.npz").is_file() else None
+    ev = run_dir if evaluation_dir is None else Path(evaluation_dir)
+    label = "RUN: " if evaluation_dir is None else "--evaluation: "
+    out = Path(out_dir) if out_dir is not None else ev / "figures"
+    result = read_json(ev / "roa.json", ConfigError, label) if (ev / "roa.json").is_file() else None
+    again = None if evaluation_dir is None else f"sacla-jax evaluate {run_dir} --out {ev}"
+    if result is not None and (why := points_mismatch(ev, result, again=again)):
+        raise ConfigError(f"{label}{why}")  # titles from one evaluation over points of another: refuse
+    data = dict(np.load(ev / "roa_points.npz")) if (ev / "roa_points.npz").is_file() else None
     written: list[Path] = []
     if result is not None and data is not None:
         written += _point_figures(result, data, out, estimator)

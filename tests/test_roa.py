@@ -435,9 +435,10 @@ def test_reach_summary_counts_unreached_and_failed_setups():
                                           "setup_failed": 0.0}
 
 
-def test_cli_eq_radius_reaches_the_sublevel_estimate(tiny_run, tmp_path):
+def test_cli_eq_radius_reaches_the_sublevel_estimate_written_beside_runs_own(tiny_run, tmp_path, capsys):
     # A radius wider than the box leaves every point out of the condition: nothing can
     # bound {V < c}, so the whole grid is inside it, whatever the trained V and policy.
+    # Written with --out, it leaves RUN's own evaluation (the default radius) as it was.
     import shutil
 
     from sacla_jax.cli import main
@@ -445,10 +446,54 @@ def test_cli_eq_radius_reaches_the_sublevel_estimate(tiny_run, tmp_path):
     run = tmp_path / "tiny"
     shutil.copytree(tiny_run, run)
     args = ["--points", "5", "--estimators", "wm_mean", "--no-surface"]
-    assert main(["evaluate", str(run), *args, "--eq-radius", "100"]) == 0
-    result = json.loads((run / "roa.json").read_text())
-    assert result["eq_radius"] == 100.0
-    assert all(row["sublevel_wm_mean"] == 100.0 for row in result["runs"])
     assert main(["evaluate", str(run), *args]) == 0  # the default: the equilibrium alone
-    rows = json.loads((run / "roa.json").read_text())["runs"]
-    assert any(row["sublevel_wm_mean"] < 100.0 for row in rows)
+    own = {name: (run / name).read_bytes() for name in ("roa.json", "roa_points.npz")}
+    assert any(row["sublevel_wm_mean"] < 100.0 for row in json.loads(own["roa.json"])["runs"])
+    wide = run / "evaluations" / "eq100"
+    assert main(["evaluate", str(run), *args, "--eq-radius", "100", "--out", str(wide)]) == 0
+    assert f"wrote {wide / 'roa.json'}" in capsys.readouterr().out
+    assert {name: (run / name).read_bytes() for name in own} == own
+    result = json.loads((wide / "roa.json").read_text())
+    assert result["eq_radius"] == 100.0 and result["run_dir"] == str(run)
+    assert all(row["sublevel_wm_mean"] == 100.0 for row in result["runs"])
+
+    # plot draws the --out evaluation into its own figures/, the curves from RUN's metrics
+    assert main(["plot", str(run), "--evaluation", str(wide)]) == 0
+    names = {p.name for p in (wide / "figures").iterdir()}
+    assert "fig2_pendulum_phase.png" in names and any(n.startswith("fig3_") for n in names)
+    assert not (run / "figures").exists()
+    # an npz that is not the one this roa.json was written with (an interrupted evaluation)
+    arrays = dict(np.load(wide / "roa_points.npz"))
+    np.savez(wide / "roa_points.npz", **{k: v for k, v in arrays.items() if k != "run_seed"})
+    assert main(["plot", str(run), "--evaluation", str(wide)]) == 2
+    assert f"sacla-jax evaluate {run} --out {wide}` again" in capsys.readouterr().err
+
+
+def test_evaluation_folders_that_would_mislabel_a_run_are_refused(tiny_run, tmp_path, capsys):
+    import shutil
+
+    from sacla_jax.cli import main
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_run, other, ignore=shutil.ignore_patterns("checkpoints"))
+    assert main(["evaluate", str(tiny_run), "--out", str(other)]) == 2
+    assert "--out" in (err := capsys.readouterr().err) and "another run directory" in err
+    (tmp_path / "a_file").write_text("")
+    assert main(["evaluate", str(tiny_run), "--out", str(tmp_path / "a_file")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert not (other / "roa.json").exists()
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["plot", str(tiny_run), "--evaluation", str(empty)]) == 2
+    assert "has no roa.json" in capsys.readouterr().err
+    # an evaluation of a grid whose runs are not RUN's (here: seeds renumbered)
+    runs = json.loads((tiny_run / "runs.json").read_text())
+    rows = [{**row, "seed": row["seed"] + 7} for row in runs]
+    (empty / "roa.json").write_text(json.dumps({"runs": rows}))
+    assert main(["plot", str(tiny_run), "--evaluation", str(empty)]) == 2
+    assert "evaluated other runs" in capsys.readouterr().err
+    (empty / "roa.json").write_text(json.dumps({"runs": rows[:1]}))
+    assert main(["plot", str(tiny_run), "--evaluation", str(empty)]) == 2
+    assert "names 1 run(s)" in capsys.readouterr().err
+    assert not (empty / "figures").exists()

@@ -137,7 +137,7 @@ def validate_args(args) -> tuple[str, ...]:
     _positive_int("--surface-samples", args.surface_samples)
     _positive_int("--surface-steps", args.surface_steps)
     if args.out is not None:
-        check_evaluation_dir(run, args.out, "--out")
+        check_out_dir(run, args.out)
     if args.checkpoint is not None:
         steps = checkpoint_steps(run)
         if args.checkpoint not in steps:
@@ -146,14 +146,14 @@ def validate_args(args) -> tuple[str, ...]:
     return estimators
 
 
-def check_evaluation_dir(run: Path, where: Path, flag: str) -> None:
-    """An evaluation folder of RUN's other than RUN itself must not be a run directory: an
-    evaluation of one run's policies written into another's would pass for that run's."""
+def check_out_dir(run: Path, where: Path) -> None:
+    """`evaluate --out` other than RUN itself must not be a run directory: an evaluation of
+    one run's policies written into another's would pass for that run's."""
     if where.exists() and not where.is_dir():
-        raise ConfigError(f"{flag}: {where} is a file, not a folder")
+        raise ConfigError(f"--out: {where} is a file, not a folder")
     if where.resolve() != run.resolve() and (where / "config.json").exists():
-        raise ConfigError(f"{flag}: {where} is another run directory (it has config.json); give a folder "
-                          f"of its own for this evaluation of {run}, or leave out {flag}")
+        raise ConfigError(f"--out: {where} is another run directory (it has config.json); give a folder "
+                          f"of its own for this evaluation of {run}, or leave out --out")
 
 
 def check_evaluation_of(run: Path, where: Path) -> None:
@@ -162,8 +162,9 @@ def check_evaluation_of(run: Path, where: Path) -> None:
 
     runs = read_json(run / "runs.json", ConfigError, "RUN: ")
     rows = read_json(where / "roa.json", ConfigError, "--evaluation: ").get("runs", [])
-    theirs = [{k: row.get(k) for k in mine} for row, mine in zip(rows, runs, strict=False)]
-    if len(rows) != len(runs) or theirs != runs:
+    same = len(rows) == len(runs) and all(
+        {k: row.get(k) for k in mine} == mine for row, mine in zip(rows, runs, strict=True))
+    if not same:
         raise ConfigError(f"--evaluation: {where / 'roa.json'} evaluated other runs than {run / 'runs.json'} "
                           f"lists (it names {len(rows)} run(s), RUN has {len(runs)}); plot it with the run "
                           "directory it was made from")
@@ -488,8 +489,7 @@ def cmd_plot(args) -> int:
         if not (args.evaluation / "roa.json").is_file():
             raise ConfigError(f"--evaluation: {args.evaluation} has no roa.json; write one with "
                               f"`sacla-jax evaluate {run} --out {args.evaluation}`")
-        check_evaluation_dir(run, args.evaluation, "--evaluation")
-        check_evaluation_of(run, args.evaluation)
+        check_evaluation_of(run, args.evaluation)  # a copy of RUN, or RUN itself, is fine
     paths = plots.plot_run(run, args.out, estimator=args.estimator, log=print, evaluation_dir=args.evaluation)
     if not paths:
         raise ConfigError(

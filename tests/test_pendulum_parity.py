@@ -115,6 +115,36 @@ def test_equilibrium_and_grid(pendulum):
     assert len(np.unique(grid[:, 1])) == 71 and len(np.unique(grid[:, 3])) == 71
 
 
+def test_one_step_from_every_roa_grid_point_matches_c_mujoco(pendulum):
+    """The true ROA estimator's step, from each of the 71 x 71 test points, against C
+    MuJoCo (float64, its default 100 solver iterations). The paper's grid reaches
+    |theta| = 2 rad, past the hinge's 90 degree stop: 1,136 of its points start inside the
+    limit, where the step is the limit's push back and 2 solver iterations must still do."""
+    import mujoco
+
+    from envs.pendulum import XML_PATH
+
+    grid = np.asarray(pendulum.grid_observations())
+    action = np.random.default_rng(0).uniform(-1, 1, (len(grid), 1)).astype(np.float32)
+    step = jax.jit(jax.vmap(lambda o, a: pendulum.step(pendulum.reset_to(o), a).obs))
+    ours = np.asarray(step(jnp.asarray(grid), jnp.asarray(action)))
+    model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+    data = mujoco.MjData(model)
+    theirs = np.empty_like(ours, dtype=np.float64)
+    for i, (obs, a) in enumerate(zip(grid, action, strict=True)):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = obs[:2], obs[2:], pendulum.action_scale * a
+        for _ in range(pendulum.frame_skip):
+            mujoco.mj_step(model, data)
+        theirs[i] = np.concatenate([data.qpos, data.qvel])
+    past_stop = np.abs(grid[:, 1]) > np.pi / 2
+    assert past_stop.sum() == 16 * 71
+    # Measured: 1.7e-5 past the stop (the pole pushed back by up to 3.9 rad/s), 1e-6 elsewhere.
+    np.testing.assert_allclose(ours[past_stop], theirs[past_stop], atol=1e-4)
+    np.testing.assert_allclose(ours[~past_stop], theirs[~past_stop], atol=1e-5)
+    assert np.abs(theirs[past_stop, 3]).max() > 1.0  # the limit did act on these points
+
+
 def test_unknown_env_name_lists_valid_names():
     import envs
 

@@ -4,7 +4,8 @@
   slower: turn them off there (newer jaxlibs reject the flag, so only on 0.10).
 - One host device per core, so the runs axis can be sharded over the cores: XLA runs a
   batched (vmapped) matmul on one thread, sharding puts each core to work.
-A user who sets XLA_FLAGS keeps exactly their own flags.
+A user who sets XLA_FLAGS keeps exactly their own flags, and is warned if they leave out
+the first.
 
 Per-program options (`scan_compiler_options`) are passed to jit instead, as they depend
 on the program's shape:
@@ -21,7 +22,11 @@ on the program's shape:
 """
 
 import os
+import warnings
 from importlib import metadata
+
+
+FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
 
 
 def default_xla_flags() -> str:
@@ -32,7 +37,7 @@ def default_xla_flags() -> str:
     except metadata.PackageNotFoundError:
         jaxlib_version = ""
     if jaxlib_version.startswith("0.10."):
-        flags.insert(0, "--xla_cpu_use_fusion_emitters=false")
+        flags.insert(0, f"{FUSION_FLAG}=false")
     return " ".join(flags)
 
 
@@ -50,6 +55,17 @@ def scan_compiler_options(runs_per_device: int, backend: str) -> dict[str, str]:
     return {}
 
 
+def missing_fusion_flag(user_flags: str) -> bool:
+    """Whether `user_flags` leave out the flag without which jaxlib 0.10 steps Fetch ~1000x
+    slower (the device count matters less, and not at all on a GPU: no warning for it)."""
+    return FUSION_FLAG in default_xla_flags() and FUSION_FLAG not in user_flags
+
+
 def set_default_xla_flags() -> None:
     if "XLA_FLAGS" not in os.environ:
         os.environ["XLA_FLAGS"] = default_xla_flags()
+        return
+    if missing_fusion_flag(os.environ["XLA_FLAGS"]):
+        warnings.warn(f"XLA_FLAGS is set, so sacla-jax adds none of its own flags, but without "
+                      f"{FUSION_FLAG}=false jaxlib 0.10 steps Fetch about 1000x slower on the CPU: "
+                      "add it to XLA_FLAGS", stacklevel=3)

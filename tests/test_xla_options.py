@@ -1,5 +1,7 @@
 """Per-program XLA options: CONCURRENT command-buffer scheduling for small GPU programs only."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -49,3 +51,19 @@ def test_the_trainer_compiles_with_the_options_it_reports(monkeypatch, pendulum)
     assert dict(bad.compiler_options) == {SCHEDULING_OPTION: "CONCURRENTLY"}
     with pytest.raises(Exception, match="not a valid enum value"):
         bad.run_chunk(bad.init(run_keys(bad.config)), 2)
+
+
+
+def test_user_xla_flags_without_the_fusion_flag_are_warned_of_on_jaxlib_0_10(monkeypatch):
+    from importlib import metadata
+
+    from sacla_jax import xla_flags
+
+    needed = metadata.version("jaxlib").startswith("0.10.")
+    assert xla_flags.missing_fusion_flag("--xla_gpu_autotune_level=0") == needed
+    assert not xla_flags.missing_fusion_flag(f"{xla_flags.FUSION_FLAG}=false")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    if needed:
+        with pytest.warns(UserWarning, match="1000x slower"):
+            xla_flags.set_default_xla_flags()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"  # kept as given

@@ -102,8 +102,9 @@ class Config:
     init_alpha: float = 1.0
     log_std_min: float = -20.0
     log_std_max: float = 2.0
-    # NLF: the authors' 2x16 tanh with lr 4e-7 barely moves in 200k steps; 64x64 tanh at
-    # 3e-4 learns a usable V (see README), and is still cheap next to the critics.
+    # NLF: the authors' 2x16 tanh with lr 4e-7 can barely move (Adam: at most ~lr a step,
+    # 0.08 a weight in 200k steps); 64x64 tanh at 3e-4 learns a usable V (see README), and
+    # is still cheap next to the critics.
     nlf_hidden: tuple[int, ...] = (64, 64)
     nlf_lr: float = 3e-4
     nlf_form: str = "abs"  # "abs": |net(x)| + eps (paper); "quadratic": ||phi(x)-phi(g)||^2 + ...

@@ -348,17 +348,23 @@ def test_nan_in_one_run_is_flagged_and_the_others_go_on():
     hp = run_hyperparams(config)
     hp = hp._replace(critic_lr=hp.critic_lr.at[2].set(1e38))  # run 2 diverges
     state = trainer.init(run_keys(config), hp)
-    for _ in range(2):
-        state, _ = trainer.run_chunk(state, 150)
+    state, _ = trainer.run_chunk(state, 150)
+    at_150 = jax.device_get(state.runs.learner.params)
+    assert bool(jax.device_get(state.runs.health.failed[2]))  # diverged on its first gradient steps
+    state, _ = trainer.run_chunk(state, 150)
     health = jax.device_get(state.runs.health)
     assert list(health.failed) == [False, False, True, False]
-    assert config.learning_starts <= health.step[2] <= 300  # the first gradient steps diverge
+    assert config.learning_starts <= health.step[2] <= 150
     assert HEALTH_QUANTITIES[health.quantity[2]] in ("critic_loss", "actor_loss", "shaped_reward")
-    for r in (0, 1, 3):
-        params = jax.tree_util.tree_map(lambda x, r=r: x[r], state.runs.learner.params)
-        assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(params))
-    frozen = jax.tree_util.tree_map(lambda x: x[2], state.runs.learner.params.actor)
-    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(frozen))  # last finite values
+    params = jax.device_get(state.runs.learner.params)
+    # The failed run is frozen at its last finite values: no update after it failed.
+    for frozen, before in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(at_150), strict=True):
+        assert np.all(np.isfinite(frozen[2])) and np.array_equal(frozen[2], before[2])
+    # The others train exactly as they do beside a healthy run 2 (same program and keys).
+    healthy, _ = trainer.run_chunk(trainer.init(run_keys(config), run_hyperparams(config)), 300)
+    healthy = jax.device_get(healthy.runs.learner.params)
+    for ours, reference in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(healthy), strict=True):
+        np.testing.assert_allclose(ours[[0, 1, 3]], reference[[0, 1, 3]], rtol=1e-6, atol=1e-7)
 
 
 def test_same_config_and_seed_give_identical_metrics(tiny_run, tmp_path):

@@ -42,14 +42,20 @@ def test_samples_only_filled_slots():
 
 
 def test_sampling_under_vmap_respects_each_runs_fill():
-    bufs = jax.vmap(lambda _: buffer_init(8, 3, 1))(jnp.arange(2))
-    add = jax.vmap(buffer_add)
-    for i in range(3):
-        bufs = add(bufs, jax.vmap(lambda r, i=i: _transition(float(i) + 10 * r))(jnp.arange(2.0)))
+    # Run 0 holds 2 transitions, run 1 holds 5: a sampler using one run's size for both
+    # would draw run 0's empty slots (reward 0) or never run 1's last three.
+    def filled(run: int, count: int):
+        buf = buffer_init(8, 3, 1)
+        for i in range(1, count + 1):
+            buf = buffer_add(buf, _transition(float(i) + 10 * run))
+        return buf
+
+    bufs = jax.tree_util.tree_map(lambda *b: jnp.stack(b), filled(0, 2), filled(1, 5))
+    assert list(np.asarray(bufs.size)) == [2, 5]
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    batch = jax.vmap(buffer_sample, in_axes=(0, 0, None))(bufs, keys, 64)
-    assert set(np.unique(batch.reward[0])) <= {0.0, 1.0, 2.0}
-    assert set(np.unique(batch.reward[1])) <= {10.0, 11.0, 12.0}
+    batch = jax.vmap(buffer_sample, in_axes=(0, 0, None))(bufs, keys, 256)
+    assert set(np.unique(batch.reward[0])) == {1.0, 2.0}
+    assert set(np.unique(batch.reward[1])) == {11.0, 12.0, 13.0, 14.0, 15.0}
 
 
 def test_terminated_stops_bootstrap_truncated_does_not():

@@ -477,6 +477,29 @@ def test_atomic_writes_keep_the_old_file_when_the_rename_fails(tmp_path, monkeyp
     assert [json.loads(line)["step"] for line in metrics.read_text().splitlines()] == [150]
 
 
+def test_the_buffer_stores_truncation_as_not_terminated(pendulum):
+    # Episodes cut at 3 steps (a time limit, the pole still up): the trainer must store
+    # the env's `terminated` (0, so the critic bootstraps), not `done` (1).
+    from brax.envs.base import Wrapper
+
+    class TruncateAt3(Wrapper):
+        def step(self, state, action):
+            state = self.env.step(state, action)
+            truncated = (state.info["steps"] >= 3).astype(jnp.float32)
+            return state.replace(done=jnp.maximum(state.done, truncated),
+                                 info={**state.info, "truncated": truncated})
+
+    config = preset("pendulum", methods=("sac",), seeds=1, eval_estimators=(), **TINY)
+    trainer = make_train(config, env=TruncateAt3(pendulum))
+    state, metrics = trainer.run_chunk(trainer.init(run_keys(config)), 30)
+    done = np.asarray(metrics["episode_done"][:, 0]) > 0
+    stored = jax.device_get(state.runs.buffer.data)
+    # (random actions may tip the pole past 0.2 rad within 3 steps: a real termination)
+    fell = np.abs(stored.next_obs[0, :30, 1]) > pendulum.theta_limit
+    np.testing.assert_array_equal(stored.terminated[0, :30], fell.astype(np.float32))
+    assert (done & ~fell).sum() >= 3  # truncations, stored as not terminated
+
+
 def test_a_non_finite_observation_flags_the_run_at_its_step(pendulum):
     # The env itself goes wrong (an observation of NaN at the third step of an episode),
     # before any gradient step: the run is flagged with the quantity "observation".

@@ -146,6 +146,7 @@ def test_actions_clipped(env, fns):
     """Out-of-range actions act as their clipped values (the original clips to [-1, 1])."""
     s = fns["reset"](jax.random.PRNGKey(1))
     a = jnp.asarray(SEQS["unclipped"][0], jnp.float32)
+    assert np.abs(np.asarray(a)).max() > 1.5  # the action is out of range, so clipping acts
     np.testing.assert_array_equal(np.asarray(fns["step"](s, a).obs),
                                   np.asarray(fns["step"](s, jnp.clip(a, -1, 1)).obs))
 
@@ -181,6 +182,7 @@ def test_goal_sampling(env, genv):
     keys = jax.random.split(jax.random.PRNGKey(3), 512)
     goals = np.asarray(jax.jit(jax.vmap(lambda k: env.reset(k).info["goal"]))(keys))
     init = genv.unwrapped.initial_gripper_xpos
+    assert fr.TARGET_RANGE == genv.unwrapped.target_range == 0.15  # Gymnasium-Robotics' FetchReach
     off = goals - init
     assert np.all(np.abs(off) <= fr.TARGET_RANGE + 1e-6)
     assert np.all(off.min(0) < -0.13) and np.all(off.max(0) > 0.13)  # spread across it

@@ -52,14 +52,21 @@ def test_second_run_hits_the_cache_and_matches(tmp_path):
     cache = tmp_path / "cache"
     env = {**_base_env(), "SACLA_JAX_CACHE": str(cache)}
 
+    # jax logs each persistent-cache hit and miss at debug level for this module
+    env["JAX_DEBUG_LOG_MODULES"] = "jax._src.compiler"
+
     def train(name):
         cmd = [sys.executable, "-m", "sacla_jax", "train", *ARGS, "--out", str(tmp_path / name)]
         proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stdout + proc.stderr
-        return sorted(p.name for p in cache.iterdir())
+        return sorted(p.name for p in cache.iterdir()), proc.stderr
 
-    cold = train("cold")
+    cold, cold_log = train("cold")
     assert cold, "the first run wrote nothing to the cache"
-    warm = train("warm")
+    assert "CACHE MISS for 'jit_run_chunk'" in cold_log and "cache hit for 'jit_run_chunk'" not in cold_log
+    warm, warm_log = train("warm")
     assert warm == cold, "the second, identical run compiled something new"
+    # Equal file names alone would not show a hit: jax does not rewrite an existing entry.
+    assert "Persistent compilation cache hit for 'jit_run_chunk'" in warm_log, warm_log[-3000:]
+    assert "CACHE MISS for 'jit_run_chunk'" not in warm_log
     assert (tmp_path / "cold" / "metrics.jsonl").read_bytes() == (tmp_path / "warm" / "metrics.jsonl").read_bytes()

@@ -248,8 +248,19 @@ def test_merge_without_evaluation_joins_config_runs_and_metrics(tmp_path):
     a = fake_run(tmp_path / "a", METHODS[:1], evaluated=False)
     b = fake_run(tmp_path / "b", METHODS[1:], evaluated=False)
     merge_dirs(tmp_path / "out", [a, b])
-    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    out = tmp_path / "out"
+    names = sorted(p.name for p in out.iterdir())
+    # no roa.json or roa_points.npz made up for parts that were never evaluated
     assert names == ["config.json", "merged_from.json", "metrics.jsonl", "runs.json", "summary.json"]
+    config = json.loads((out / "config.json").read_text())
+    runs = json.loads((out / "runs.json").read_text())
+    assert config["methods"] == list(METHODS) and Config.from_dict(config).runs() == runs
+    part_rows = [[json.loads(x) for x in (p / "metrics.jsonl").read_text().splitlines()] for p in (a, b)]
+    want = sorted(part_rows[0] + [{**r, "run": r["run"] + 2} for r in part_rows[1]],
+                  key=lambda r: (r["step"], r["run"]))
+    got = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert got == want and len(got) == 8 * len(STEPS)
+    assert [r["run"] for r in got[:8]] == list(range(8))
 
 
 @pytest.mark.parametrize(

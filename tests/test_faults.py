@@ -1,6 +1,7 @@
 """Faults with real processes (slow: `make test-slow`): SIGKILL at a random moment leaves
 the last checkpoint intact and --resume finishes with the same metrics as an uninterrupted
-run; SIGINT and SIGTERM checkpoint and exit cleanly; sharding over 4 host devices changes nothing."""
+run; SIGINT and SIGTERM checkpoint and exit cleanly; sharding over 4 host devices (6 runs, padded
+to 8) changes nothing."""
 
 import json
 import os
@@ -72,30 +73,36 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_stop_signal_saves_a_checkpoint_and_exits_cleanly(tmp_path, signum):
-    proc = _cli(tmp_path / "run")
-    _wait_for_checkpoint(tmp_path / "run", proc)
+    # Checkpoints only at the last step (4000), so any checkpoint before it is the stop's.
+    out = tmp_path / "run"
+    proc = _cli(out, "--steps", "4000", "--set", "checkpoint_every=4000")
+    deadline = time.time() + 300
+    while not ((out / "metrics.jsonl").is_file() and (out / "metrics.jsonl").read_text()):
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.time() < deadline, "no metrics row within 300 s"
+        time.sleep(0.1)
     proc.send_signal(signum)
     output, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, output
     assert "interrupted at step" in output and "--resume" in output
-    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     from sacla_jax.checkpoint import latest_step
 
-    assert latest_step(tmp_path / "run" / "checkpoints") == rows[-1]["step"]
-    assert not (tmp_path / "run" / "summary.json").exists()
+    assert latest_step(out / "checkpoints") == rows[-1]["step"] < 4000
+    assert not (out / "summary.json").exists()
 
 
 SHARD_SCRIPT = """
 import sys, numpy as np, jax
 from sacla_jax.config import preset
 from sacla_jax.trainer import make_train, run_keys
-config = preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=1, total_steps=400,
+config = preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=2, total_steps=400,
                 learning_starts=100, batch_size=32, actor_hidden=(16,), critic_hidden=(16,),
                 nlf_hidden=(8,), wm_hidden=(8,), eval_estimators=())
 trainer = make_train(config)
 state, _ = trainer.run_chunk(trainer.init(run_keys(config)), 200)
 leaves = jax.tree_util.tree_leaves(jax.device_get(state.runs.learner.params))
-np.savez(sys.argv[1], devices=trainer.mesh.devices.size, *[x[:3] for x in leaves])
+np.savez(sys.argv[1], devices=trainer.mesh.devices.size, padded=trainer.num_padded, *[x[:6] for x in leaves])
 """
 
 
@@ -107,9 +114,12 @@ def test_sharded_over_4_devices_equals_one_device(tmp_path):
         out = tmp_path / f"d{count}.npz"
         subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(out)], cwd=REPO, env=env, check=True, timeout=600)
         results[count] = np.load(out)
-    assert int(results[1]["devices"]) == 1 and int(results[4]["devices"]) == 3  # 3 runs: never more devices
+    # 6 runs over 4 devices: padded to 8, two per device (the padding never saved)
+    assert int(results[1]["devices"]) == 1 and int(results[1]["padded"]) == 6
+    assert int(results[4]["devices"]) == 4 and int(results[4]["padded"]) == 8
     for key in results[1].files:
-        if key != "devices":
+        if key not in ("devices", "padded"):
+            assert results[1][key].shape[0] == 6
             np.testing.assert_allclose(results[1][key], results[4][key], rtol=1e-5, atol=1e-5)
 
 

@@ -25,7 +25,6 @@ import os
 import warnings
 from importlib import metadata
 
-
 FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
 
 
@@ -61,11 +60,16 @@ def missing_fusion_flag(user_flags: str) -> bool:
     return FUSION_FLAG in default_xla_flags() and FUSION_FLAG not in user_flags
 
 
+_warned_of = set()  # the user flags warned of: both packages call set_default_xla_flags
+
+
 def set_default_xla_flags() -> None:
     if "XLA_FLAGS" not in os.environ:
         os.environ["XLA_FLAGS"] = default_xla_flags()
         return
-    if missing_fusion_flag(os.environ["XLA_FLAGS"]):
+    user_flags = os.environ["XLA_FLAGS"]
+    if missing_fusion_flag(user_flags) and user_flags not in _warned_of:
+        _warned_of.add(user_flags)
         warnings.warn(f"XLA_FLAGS is set, so sacla-jax adds none of its own flags, but without "
                       f"{FUSION_FLAG}=false jaxlib 0.10 steps Fetch about 1000x slower on the CPU: "
                       "add it to XLA_FLAGS", stacklevel=3)

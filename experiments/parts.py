@@ -13,6 +13,7 @@ parts are the very runs the one program would train, and `sacla-jax merge` joins
   python -m experiments.parts archive runs/parts/fetch_reach/a0
   python -m experiments.parts merge --env fetch_reach runs/fetch_reach-parts
   python -m experiments.parts report --env fetch_reach   # once all are archived: merge, plot, report
+  python -m experiments.parts report --env fetch_reach --so-far   # the same for the seeds done so far
 
 A part trains into runs/parts/ENV/NAME (NAME = method-group letter + seed: a0 is the first
 two methods with seed 0). Once trained and evaluated, `archive` checks its config against
@@ -21,7 +22,8 @@ keeps: roa_points.npz without its per-point state arrays, which no figure reads 
 are three quarters of it. `merge` joins the archived parts of the seeds every method group
 has finished into one run directory, for `sacla-jax plot` and `experiments.paper
 --report-only`; `report` does all three once every part is archived, and the chain runs it
-as its last step.
+as its last step. `report --so-far` does them for the seeds done so far, into files of their
+own (ENV_parts_Nseeds.md), which the full grid's report never replaces.
 """
 
 from __future__ import annotations
@@ -468,11 +470,13 @@ def _archive(args, parts: list[Part]) -> None:
               "it stays in the grid as trained", file=sys.stderr)
 
 
-def report_paths(args) -> tuple[Path, Path]:
+def report_paths(args, seeds: int | None = None) -> tuple[Path, Path]:
     """(merged run directory, report): runs/ENV-parts and experiments/results/ENV_parts.md
-    unless given (`path`, `--results`)."""
-    out = args.path or args.runs.parent / f"{args.env}-parts"
-    return out, args.results or HERE / "results" / f"{args.env}_parts.md"
+    unless given (`path`, `--results`); with `seeds` (an interim report of the first seeds),
+    runs/ENV-parts-Nseeds and ENV_parts_Nseeds.md, which the full grid's never replace."""
+    tag = "" if seeds is None else f"{seeds}seeds"
+    out = args.path or args.runs.parent / "-".join(filter(None, (args.env, "parts", tag)))
+    return out, args.results or HERE / "results" / ("_".join(filter(None, (args.env, "parts", tag))) + ".md")
 
 
 def hardware_line(parts: list[Part], archive: Path) -> str:
@@ -491,16 +495,20 @@ def hardware_line(parts: list[Part], archive: Path) -> str:
 
 
 def _report(args, parts: list[Part]) -> None:
-    """Every part archived: merge them, plot the merged grid and write its paper report."""
+    """Every part archived (or, with --so-far, those of the seeds complete so far): merge
+    them, plot the merged grid and write its paper report."""
     from experiments.paper import write_report
     from sacla_jax.cli import main as cli
     from sacla_jax.config import ConfigError
 
     done = complete_seeds(parts, args.archive)
-    if len(done) < len(parts):
+    if len(done) < len(parts) and not args.so_far:
         raise ConfigError(f"report: {len(done)} of {len(parts)} parts are archived in full seeds; the report "
-                          "needs every one (see `parts status`), or use `merge` for the seeds so far")
-    out, results = report_paths(args)
+                          "needs every one (see `parts status`), or --so-far for an interim report of those")
+    if not done:
+        raise ConfigError("report --so-far: no seed has all its parts archived yet (see `parts status`)")
+    seeds = len({p.seed for p in done}) if len(done) < len(parts) else None
+    out, results = report_paths(args, seeds)
     args.path, args.overwrite = out, True  # an earlier merge is replaced; merge refuses anything else there
     _merge(args, parts)
     if cli(["plot", str(out)]) != 0:
@@ -509,7 +517,9 @@ def _report(args, parts: list[Part]) -> None:
              f"--env {args.env} --methods M1,M2 --seeds 1 --seed-offset SEED --steps "
              f"{parts[0].config.total_steps}`, `sacla-jax evaluate`, `parts archive`; then `parts report`")
     command = f"python -m experiments.parts report --env {args.env}"
-    write_report(args.env, out, results, command, hardware_line(parts, args.archive), train)
+    if seeds is not None:
+        command += " --so-far"
+    write_report(args.env, out, results, command, hardware_line(done, args.archive), train)
     print(f"wrote {results} (figures beside it) from {out}")
 
 
@@ -540,6 +550,8 @@ def main(argv=None) -> int:
     parser.add_argument("--chain", action="store_true", help="next: the chain of every step of every part "
                         "left, one after another (the `chain` command), instead of one step")
     parser.add_argument("--overwrite", action="store_true", help="merge: replace OUT")
+    parser.add_argument("--so-far", action="store_true", help="report: an interim report of the seeds "
+                        "whose parts are all archived (default ENV_parts_Nseeds.md)")
     parser.add_argument("--runs", type=Path, default=RUNS, help=f"where parts train (default {RUNS})")
     parser.add_argument("--archive", type=Path, default=ARCHIVE, help="where finished parts are kept "
                         "(default experiments/results/parts)")

@@ -424,7 +424,8 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
 
     runs, archive = tmp_path / "runs", tmp_path / "archive"
     plan = P.plan(GRID)
-    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, path=None, results=None, overwrite=False)
+    args = argparse.Namespace(env="pendulum", runs=runs, archive=archive, path=None, results=None, overwrite=False,
+                              so_far=False)
 
     def trained(part):  # where it trained, as summary.json's segments say
         run = part_run(runs, part)
@@ -434,10 +435,24 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
         (run / "summary.json").write_text(json.dumps({**summary, "segments": [segment]}))
         return run
 
+    args.so_far = True
+    with pytest.raises(ConfigError, match="report --so-far: no seed has all its parts archived"):
+        P._report(args, plan)
     for part in plan[:3]:
         P.archive_part(trained(part), plan, archive)
-    with pytest.raises(ConfigError, match="report: 2 of 4 parts are archived in full seeds"):
+    args.so_far = False
+    with pytest.raises(ConfigError, match="report: 2 of 4 parts are archived in full seeds.*--so-far"):
         P._report(args, plan)
+    # An interim report of seed 0, the one seed with both its parts archived, beside the
+    # full grid's (which it never replaces).
+    assert P.report_paths(args, 1) == (tmp_path / "pendulum-parts-1seeds",
+                                       P.HERE / "results" / "pendulum_parts_1seeds.md")
+    args.so_far, args.results = True, tmp_path / "interim.md"
+    P._report(args, plan)
+    interim = args.results.read_text()
+    assert "(4 methods x 1 seeds)" in interim and "parts report --env pendulum --so-far`" in interim
+    assert "; 2 parts of 2 runs" in interim and (tmp_path / "pendulum-parts-1seeds" / "roa.json").is_file()
+    args.so_far, args.path = False, None
     P.archive_part(trained(plan[3]), plan, archive)
     out, results = tmp_path / "pendulum-parts", tmp_path / "r.md"
     assert P.report_paths(args)[0] == out

@@ -236,7 +236,7 @@ def _failed_note(summary: dict | None) -> list[str]:
 
 
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
-                 train_command: str | None = None) -> str:
+                 train_command: str | None = None, scope: str | None = None) -> str:
     """`results` (markdown) from run_dir's roa.json, config and timing, with its figures beside it."""
     roa = json.loads((run_dir / "roa.json").read_text())
     summary_path = run_dir / "summary.json"
@@ -256,6 +256,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         + ("; V and LV at the settled starts" if env == "fetch_reach" else "")
         + (f"; points within {roa['eq_radius']:g} of the equilibrium left out)" if "eq_radius" in roa else ")"),
         f"- paper length: {'yes' if full_length else 'NO, shortened'}",
+        *([f"- {scope}"] if scope else []),
         *_failed_note(summary),
         "",
         *_tables(env, roa),

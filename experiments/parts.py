@@ -513,14 +513,22 @@ def _report(args, parts: list[Part]) -> None:
     _merge(args, parts)
     if cli(["plot", str(out)]) != 0:
         raise ConfigError(f"report: `sacla-jax plot {out}` failed")
-    train = (f"python -m experiments.parts next --start --chain --env {args.env}: per part `sacla-jax train "
+    # (no backticks inside: the report quotes the whole line as code)
+    train = (f"python -m experiments.parts next --start --chain --env {args.env} (per part: sacla-jax train "
              f"--env {args.env} --methods M1,M2 --seeds 1 --seed-offset SEED --steps "
-             f"{parts[0].config.total_steps}`, `sacla-jax evaluate`, `parts archive`; then `parts report`")
-    command = f"python -m experiments.parts report --env {args.env}"
-    if seeds is not None:
-        command += " --so-far"
-    write_report(args.env, out, results, command, hardware_line(done, args.archive), train)
+             f"{parts[0].config.total_steps}; sacla-jax evaluate; parts archive; then parts report)")
+    command = f"python -m experiments.parts report --env {args.env}" + (" --so-far" if seeds else "")
+    all_seeds = sorted({p.seed for p in parts})
+    scope = None if seeds is None else (
+        f"INTERIM: {_span(sorted({p.seed for p in done}))} of the grid's {_span(all_seeds)}; the parts of the "
+        f"others are not all archived yet; the full grid's report, {args.env}_parts.md, supersedes this one")
+    write_report(args.env, out, results, command, hardware_line(done, args.archive), train, scope)
     print(f"wrote {results} (figures beside it) from {out}")
+
+
+def _span(seeds: list[int]) -> str:
+    """'seed 0', 'seeds 0-2' (the seeds are one contiguous range: complete_seeds)."""
+    return f"seeds {seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed {seeds[0]}"
 
 
 def _merge(args, parts: list[Part]) -> None:

@@ -452,6 +452,7 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
     interim = args.results.read_text()
     assert "(4 methods x 1 seeds)" in interim and "parts report --env pendulum --so-far`" in interim
     assert "; 2 parts of 2 runs" in interim and (tmp_path / "pendulum-parts-1seeds" / "roa.json").is_file()
+    assert "- INTERIM: seed 0 of the grid's seeds 0-1; the parts of the others" in interim
     args.so_far, args.path = False, None
     P.archive_part(trained(plan[3]), plan, archive)
     out, results = tmp_path / "pendulum-parts", tmp_path / "r.md"
@@ -461,7 +462,8 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
     text = results.read_text()
     assert "(4 methods x 2 seeds)" in text and "in 4 programs (split by method and by seed; " in text
     assert "- hardware: cpu (2 cpu devices), matmul precision highest; 4 parts of 2 runs" in text
-    assert "per part `sacla-jax train --env pendulum --methods M1,M2 --seeds 1 --seed-offset SEED" in text
+    assert "(per part: sacla-jax train --env pendulum --methods M1,M2 --seeds 1 --seed-offset SEED" in text
+    assert "INTERIM" not in text
     assert (tmp_path / "r_figures").is_dir() and any((tmp_path / "r_figures").iterdir())
     args.path = None
     P._report(args, plan)  # again: its own earlier merge is replaced, nothing else is

@@ -53,7 +53,6 @@ def test_the_trainer_compiles_with_the_options_it_reports(monkeypatch, pendulum)
         bad.run_chunk(bad.init(run_keys(bad.config)), 2)
 
 
-
 def test_user_xla_flags_without_the_fusion_flag_are_warned_of_on_jaxlib_0_10(monkeypatch):
     from importlib import metadata
 

@@ -2,7 +2,7 @@
 
 On a 2-core CPU the 5-seed Fetch grid takes about 14 h in one program, more than a session,
 and a run directory lives only as long as its machine. One part (one seed of two methods)
-trains to the full length in about 2-2.5 h. A run's keys depend only on its seed, so the
+trains to the full length in about 1:45-2:30 h. A run's keys depend only on its seed, so the
 parts are the very runs the one program would train, and `sacla-jax merge` joins them.
 
   python -m experiments.parts status --env fetch_reach   # every part: archived, training, new

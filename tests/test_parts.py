@@ -466,7 +466,10 @@ def test_report_merges_plots_and_writes_the_grids_report_once_every_part_is_arch
     assert "INTERIM" not in text
     assert (tmp_path / "r_figures").is_dir() and any((tmp_path / "r_figures").iterdir())
     args.path = None
+    (out / "stale").write_text("left by an earlier merge")
     P._report(args, plan)  # again: its own earlier merge is replaced, nothing else is
+    assert not (out / "stale").exists() and (out / "merged_from.json").is_file()
+    assert results.read_text() == text  # the same parts give the same report
     (out / "merged_from.json").unlink()
     args.path = None
     with pytest.raises(ConfigError, match="not an earlier merge's"):

@@ -475,8 +475,8 @@ def report_paths(args, seeds: int | None = None) -> tuple[Path, Path]:
     unless given (`path`, `--results`); with `seeds` (an interim report of the first seeds),
     runs/ENV-parts-Nseeds and ENV_parts_Nseeds.md, which the full grid's never replace."""
     tag = "" if seeds is None else f"{seeds}seeds"
-    out = args.path or args.runs.parent / "-".join(filter(None, (args.env, "parts", tag)))
-    return out, args.results or HERE / "results" / ("_".join(filter(None, (args.env, "parts", tag))) + ".md")
+    out = args.path or args.runs.parent / (f"{args.env}-parts-{tag}" if tag else f"{args.env}-parts")
+    return out, args.results or HERE / "results" / (f"{args.env}_parts_{tag}.md" if tag else f"{args.env}_parts.md")
 
 
 def hardware_line(parts: list[Part], archive: Path) -> str:

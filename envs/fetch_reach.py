@@ -40,7 +40,6 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
 
-from envs.chain_kinematics import make_kinematics
 from envs.newton import newton, spd_solve
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
@@ -48,11 +47,6 @@ XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
 
 N_SUBSTEPS = 20
 GPU_UNROLL = 5  # substeps per loop iteration on a GPU: 1.08x at 20 runs on an H100 (bench_gpu.md, session 12)
-# Forward kinematics unrolled body by body (envs/chain_kinematics.py) instead of MJX's
-# level-by-level tree walk, for envs built while it is True. The same speed on the CPU
-# (44.8 against 44.0 ms a step at 20 envs, session 19); not yet timed on a GPU, where the
-# walk's small gathers and scatters may cost launches: experiments/gpu/fetch_probe.sh does.
-CHAIN_KINEMATICS = False
 MAX_EPISODE_STEPS = 50
 ACTION_SCALE = 0.05
 TARGET_RANGE = 0.15
@@ -377,14 +371,13 @@ class _TableContacts:
 
 
 def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls_steps: int = 3,
-              table=None, chain_kinematics: bool = False):
+              table=None):
     """One physics substep (mj_step with the Euler integrator) as (qpos, qvel, qacc_warmstart)
     -> the same, for a Data `d_base` holding the mocap target. MJX's pipeline for the
     position and velocity stages (minus the stages this model does not use: tendons,
     cameras, actuators), C MuJoCo's weld reference term (see _WeldJdot), then a dense
     unrolled Newton solver (`envs.newton.newton`) and the Euler step with implicit joint damping.
-    Only hinge and slide joints, so qpos integrates as qpos + h qvel. `chain_kinematics`:
-    envs.chain_kinematics' body-by-body kinematics in place of MJX's tree walk."""
+    Only hinge and slide joints, so qpos integrates as qpos + h qvel."""
     from mujoco.mjx._src import collision_driver, constraint, passive, smooth
 
     assert np.all(np.isin(m.jnt_type, [mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE]))
@@ -396,7 +389,7 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
 
     # Each stage under its own name, so that a GPU profile (experiments/gpu/profile.py,
     # "by stage") can sum its kernels; names change the program's metadata only.
-    kinematics = jax.named_call(make_kinematics(m) if chain_kinematics else smooth.kinematics, name="kinematics")
+    kinematics = jax.named_call(smooth.kinematics, name="kinematics")
     com_pos = jax.named_call(smooth.com_pos, name="com_pos")
     crb = jax.named_call(smooth.crb, name="crb")
     contacts = jax.named_call(collision_driver.collision if table is None else (lambda mx, d: table(d)),
@@ -467,7 +460,7 @@ class FetchReach(Env):
         mujoco.mj_forward(m, d)
         self._d0 = mjx.put_data(m, d)
         table = _TableContacts(m, self._m, self._d0) if contacts == "table" else None
-        self._substep = make_step(m, weld_jdot, iterations, ls_iterations, table, CHAIN_KINEMATICS)
+        self._substep = make_step(m, weld_jdot, iterations, ls_iterations, table)
         self.initial_qpos, self.initial_qvel = d.qpos.copy(), d.qvel.copy()
         self._obs0 = self._observation(self._d0)  # (10,) at reset
         # grip site offset from the gripper body (world frame; the weld holds the rotation)

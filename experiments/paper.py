@@ -209,6 +209,41 @@ def _ordering(env: str, roa: dict) -> list[str]:
     return ["", f"Ordering by WM-sample ROA, ours: {ours}; paper: {paper}. {verdict}"]
 
 
+def _over_training(env: str, metrics: list[dict]) -> list[str]:
+    """The WM-sample ROA of the evaluations made during training (metrics.jsonl), at the steps
+    every run has: per method the mean over evaluations and seeds, the std over the
+    evaluations within a seed averaged over seeds (the paper's second metric, its "std over
+    intervals of 10k steps"), and at how many evaluations its seed mean was the highest. The
+    final ordering above is one draw of these; this says whether it holds over training."""
+    curves: dict[str, dict[int, dict[int, float]]] = {}
+    for row in metrics:
+        if row.get("roa_wm_sample") is not None:
+            curves.setdefault(row["method"], {}).setdefault(row["seed"], {})[row["step"]] = row["roa_wm_sample"]
+    methods = [m for m in PAPER[env] if m in curves]
+    if not methods:
+        return []
+    steps = sorted(set.intersection(*(set(c) for m in methods for c in curves[m].values())))
+    if len(steps) < 2:
+        return []
+    seed_means = {m: [statistics.fmean(c[t] for c in curves[m].values()) for t in steps] for m in methods}
+    highest = [max(methods, key=lambda m: seed_means[m][i]) for i in range(len(steps))]
+    lines = [
+        "",
+        f"Over training: the WM-sample ROA (main points) of the {len(steps)} evaluations from step "
+        f"{steps[0]:,} to {steps[-1]:,} (metrics.jsonl; they draw their own WM samples, so the last "
+        "differs a little from the table above):",
+        "",
+        "| method | mean over evaluations | std over evaluations (paper's 2nd metric) | paper's +- | highest at |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for m in methods:
+        per_seed_std = [statistics.stdev(c[t] for t in steps) for c in curves[m].values()]
+        mean = statistics.fmean(seed_means[m])
+        lines.append(f"| {m} | {mean:.2f} | {statistics.fmean(per_seed_std):.2f} | {PAPER[env][m][1]:.2f} | "
+                     f"{highest.count(m)} of {len(steps)} |")
+    return lines
+
+
 def _sublevel_note(env: str, roa: dict, config: dict) -> list[str]:
     """Why every sublevel estimate is 0 with the paper's V = |net(x)| + eps."""
     if config.get("nlf_form", "abs") != "abs" or not all(
@@ -238,10 +273,13 @@ def _failed_note(summary: dict | None) -> list[str]:
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
                  train_command: str | None = None, scope: str | None = None) -> str:
     """`results` (markdown) from run_dir's roa.json, config and timing, with its figures beside it."""
+    from sacla_jax.plots import read_metrics
+
     roa = json.loads((run_dir / "roa.json").read_text())
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
     config = json.loads((run_dir / "config.json").read_text())
+    metrics = read_metrics(run_dir / "metrics.jsonl")  # [] where training logged none
     full_length = roa["step"] == grid_config(env, None).total_steps
     lines = [
         f"# {env}: ROA % after {roa['step']:,} steps ({len(config['methods'])} methods x "
@@ -265,6 +303,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         *_unreached_notes(roa),
         *_rounding_level_note(roa),
         *_ordering(env, roa),
+        *_over_training(env, metrics),
         "",
         f"Figures: `{results.stem}_figures/` beside this file ({FIGURES[env]}).",
         "",

@@ -63,3 +63,24 @@ def test_a_method_of_one_seed_shows_no_spread_in_the_tables():
     roa = _roa([85.0, 75.0, 65.0, 55.0], 2.5, seeds=2)
     roa["point_sets"] = {"main": {}}
     assert "| 85.00 +- 2.50 |" in "\n".join(_tables("pendulum", roa))
+
+
+def test_over_training_table_from_the_in_training_evaluations():
+    from experiments.paper import _over_training
+
+    # two seeds, three evaluations; sacla:0.5 leads at the first two, sac at the last; a step
+    # only one run logged (30k, sacla:1 seed 0) is left out, as are rows without an ROA
+    values = {"sacla:0.5": [[60, 70, 50], [62, 72, 52]], "sacla:1": [[40, 40, 40], [44, 44, 44]],
+              "polyc:0.5": [[10, 20, 30], [10, 20, 30]], "sac": [[50, 50, 80], [50, 50, 90]]}
+    metrics = [{"method": m, "seed": seed, "step": 10_000 * (10 + i), "roa_wm_sample": float(v)}
+               for m, seeds in values.items() for seed, curve in enumerate(seeds) for i, v in enumerate(curve)]
+    metrics += [{"method": "sacla:1", "seed": 0, "step": 30_000, "roa_wm_sample": 99.0},
+                {"method": "sac", "seed": 0, "step": 5_000, "critic_loss": 1.0}]
+    lines = _over_training("pendulum", metrics)
+    assert "of the 3 evaluations from step 100,000 to 120,000" in lines[1]
+    rows = {line.split(" | ")[0][2:]: line for line in lines if line.startswith("| ") and "---" not in line}
+    # sacla:0.5: mean of 61, 71, 51 is 61; std within seed 0 (60, 70, 50) and seed 1 is 10 each
+    assert rows["sacla:0.5"] == "| sacla:0.5 | 61.00 | 10.00 | 1.00 | 2 of 3 |"
+    assert rows["sacla:1"] == "| sacla:1 | 42.00 | 0.00 | 0.82 | 0 of 3 |"
+    assert rows["sac"].endswith(" | 1 of 3 |") and rows["sac"].startswith("| sac | 61.67 | ")
+    assert _over_training("pendulum", metrics[:1]) == []  # one evaluation: no spread to show

@@ -324,7 +324,8 @@ def _status(args, parts: list[Part]) -> None:
         states.append(what)
         print(f"{part.name:<4} {','.join(part.methods):<22} seed {part.seed}  {what:<9} {detail}")
     done = complete_seeds(parts, args.archive)
-    print(f"{len(done)} of {len(parts)} parts archived in full seeds; "
+    archived = states.count("archived")
+    print(f"{archived} of {len(parts)} parts archived, {len(done)} of them in full seeds; "
           f"`merge` joins seeds {sorted({p.seed for p in done}) or 'none yet'}")
     if left := time_left(parts, states, args.runs, args.archive):
         print(left)

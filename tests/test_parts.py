@@ -338,6 +338,8 @@ def test_the_chain_stops_after_a_failed_interrupted_or_signalled_step(tmp_path, 
     assert {"fail": "exit status 3", "interrupt": "training stopped before its end",
             "signal": "stopped by a signal"}[case] in out
     assert [p.name for p in plan if P.state(p, args.runs, args.archive)[0] == "archived"] == ["a0"]
+    P._status(args, plan)  # a0 is archived, its seed's b0 is not
+    assert "1 of 4 parts archived, 0 of them in full seeds; `merge` joins seeds none yet" in capsys.readouterr().out
     fake.fail = fake.interrupt = fake.signal_at = None
     assert P.chain(args, plan, run=fake) == 0  # a new chain goes on from there
     assert fake.seen[len(want) + 3][0] == "b0" and P.complete_seeds(plan, args.archive) == plan

@@ -171,6 +171,7 @@ def main(argv=None) -> int:
         parser.error(str(err))
     print(text)
     if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
         args.out.with_suffix(".json").write_text(json.dumps(result, indent=1))
     return 0

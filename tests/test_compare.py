@@ -89,3 +89,18 @@ def test_compare_cli_names_a_corrupt_roa_json(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "a"), str(tmp_path / "b")])
     assert "b/roa.json: unreadable" in capsys.readouterr().err
+
+
+def test_compare_cli_writes_out_into_a_new_folder(tmp_path):
+    import json
+
+    from experiments.compare import main
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.jsonl").write_text(
+            '{"step": 10, "run": 0, "method": "sac", "episode_return": 0.0, "roa_wm_sample": 5.0}\n')
+    out = tmp_path / "new" / "cmp.md"
+    assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    assert "| sac |" in out.read_text()
+    assert "sac" in json.loads(out.with_suffix(".json").read_text())["methods"]

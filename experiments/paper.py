@@ -65,9 +65,38 @@ def _cell(stats: dict | None, seeds: int) -> str:
     return f"{stats['mean']:.2f} +- {stats['std']:.2f}"
 
 
-def _rounding_level_note(roa: dict) -> list[str]:
+def _true_sign_splits(run_dir: Path) -> dict:
+    """Per point-set suffix ("" or "_goalbox"), the true LVs' ties and the negative share of
+    the rest per run (experiments.lie_signs), from roa_points.npz; {} where there is none."""
+    import numpy as np
+
+    from experiments.lie_signs import boxes, sign_split
+
+    path = run_dir / "roa_points.npz"
+    if not path.is_file():
+        return {}
+    with np.load(path) as points:
+        if "lie_true" not in points:
+            return {}
+        return {("" if box == "main" else "_goalbox"): sign_split(lie) for box, lie in boxes(points, "true").items()}
+
+
+def _ties_sentence(split: dict) -> str:
+    ties = [v for v in split["ties"].tolist() if v == v]  # NaN: a run without finite points
+    rest = [v for v in split["negative_of_rest"].tolist() if v == v]
+    if not ties:
+        return ""
+    text = (f" A median {statistics.median(ties):.0f}% ({min(ties):.0f}-{max(ties):.0f}%) of the true LVs per "
+            "run are exact ties, V(x') == V(x) as floats, which the ROA % counts as not decreasing")
+    if rest:
+        text += f"; of the rest a median {statistics.median(rest):.0f}% are negative"
+    return text + " (`python -m experiments.lie_signs`)."
+
+
+def _rounding_level_note(roa: dict, splits: dict | None = None) -> list[str]:
     """A paragraph for each point set where most runs' true LVs are rounding-level
-    (`tiny_lv_*`, sacla_jax.roa.TINY_LV): the ROA % there counts signs of rounding."""
+    (`tiny_lv_*`, sacla_jax.roa.TINY_LV): the ROA % there counts signs of rounding. With
+    `splits` (_true_sign_splits), it says how many are exact ties and how the rest split."""
     from sacla_jax.roa import TINY_LV, TINY_LV_WARN
 
     def span(vals):
@@ -86,7 +115,8 @@ def _rounding_level_note(roa: dict) -> list[str]:
             "",
             f"On the {name} points most true Lie derivatives are rounding-level: in {span(true)}% of the "
             f"points per run |LV| < {TINY_LV:g} x median V ({others}), where a recompiled program can flip "
-            "their signs. The ROA % there counts signs of rounding more than stability.",
+            "their signs. The ROA % there counts signs of rounding more than stability."
+            + (_ties_sentence(splits[suffix]) if splits and suffix in splits else ""),
         ]
     return lines
 
@@ -301,7 +331,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
         "",
         STD_NOTE,
         *_unreached_notes(roa),
-        *_rounding_level_note(roa),
+        *_rounding_level_note(roa, _true_sign_splits(run_dir)),
         *_ordering(env, roa),
         *_over_training(env, metrics),
         "",

@@ -84,3 +84,21 @@ def test_over_training_table_from_the_in_training_evaluations():
     assert rows["sacla:1"] == "| sacla:1 | 42.00 | 0.00 | 0.82 | 0 of 3 |"
     assert rows["sac"].endswith(" | 1 of 3 |") and rows["sac"].startswith("| sac | 61.67 | ")
     assert _over_training("pendulum", metrics[:1]) == []  # one evaluation: no spread to show
+
+
+def test_rounding_level_note_says_how_many_lvs_are_exact_ties(tmp_path):
+    import numpy as np
+
+    from experiments.paper import _rounding_level_note, _true_sign_splits
+
+    # two runs on one box, both mostly rounding-level; run 0: 2 ties of 4, the rest 1 of 2
+    # negative; run 1: 1 tie of 4, the rest 2 of 3 negative
+    roa = {"runs": [{"tiny_lv_true": 90.0, "tiny_lv_wm_mean": 50.0}, {"tiny_lv_true": 95.0, "tiny_lv_wm_mean": 60.0}]}
+    np.savez(tmp_path / "roa_points.npz", lie_true=np.array([[0.0, 0.0, -1e-9, 1e-9], [0.0, -1e-9, -2e-9, 3e-9]]))
+    (note,) = [line for line in _rounding_level_note(roa, _true_sign_splits(tmp_path)) if line]
+    assert "in 90-95% of the points per run" in note
+    assert "A median 38% (25-50%) of the true LVs per run are exact ties" in note
+    assert "of the rest a median 58% are negative" in note
+    # without roa_points.npz (a report of roa.json alone) the paragraph stays as it was
+    (plain,) = [line for line in _rounding_level_note(roa, _true_sign_splits(tmp_path / "none")) if line]
+    assert note.startswith(plain) and "exact ties" not in plain

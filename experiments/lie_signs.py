@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,20 @@ def boxes(points: np.lib.npyio.NpzFile, estimator: str) -> dict:
     return out
 
 
+def load_lies(path: Path, estimator: str) -> dict:
+    """`boxes` of the roa_points.npz at `path`, read in full; a ValueError naming the file
+    when it is missing, cut short or lacks the estimator."""
+    if not path.is_file():
+        raise ValueError(f"{path}: missing (run `sacla-jax evaluate {path.parent}` first)")
+    try:
+        with np.load(path) as points:
+            return {box: np.asarray(lie) for box, lie in boxes(points, estimator).items()}
+    except (OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{path}: unreadable ({err})") from None
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
 def _range(values: np.ndarray) -> str:
     values = values[np.isfinite(values)]
     if values.size == 0:
@@ -57,20 +72,17 @@ def _range(values: np.ndarray) -> str:
 
 
 def report(run: Path, estimator: str, per_run: bool) -> list[str]:
-    path = run / "roa_points.npz"
-    if not path.is_file():
-        raise ValueError(f"{path}: missing (run `sacla-jax evaluate {run}` first)")
+    lies = load_lies(run / "roa_points.npz", estimator)
     runs = read_json(run / "runs.json", ConfigError, "RUN: ")
     lines = [f"{run}: {len(runs)} runs, {estimator} LV; % min / median / max over runs"]
-    with np.load(path) as points:
-        for box, lie in boxes(points, estimator).items():
-            split = sign_split(lie)
-            lines.append(f"  {box:8s} ties {_range(split['ties'])}   negative of the rest "
-                         f"{_range(split['negative_of_rest'])}")
-            if per_run:
-                for i, meta in enumerate(runs):
-                    lines.append(f"    run {i:2d} {meta['method']:10s} seed {meta['seed']}: ties "
-                                 f"{split['ties'][i]:5.1f}, negative of the rest {split['negative_of_rest'][i]:5.1f}")
+    for box, lie in lies.items():
+        split = sign_split(lie)
+        lines.append(f"  {box:8s} ties {_range(split['ties'])}   negative of the rest "
+                     f"{_range(split['negative_of_rest'])}")
+        if per_run:
+            for i, meta in enumerate(runs):
+                lines.append(f"    run {i:2d} {meta['method']:10s} seed {meta['seed']}: ties "
+                             f"{split['ties'][i]:5.1f}, negative of the rest {split['negative_of_rest'][i]:5.1f}")
     return lines
 
 

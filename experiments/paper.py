@@ -68,17 +68,17 @@ def _cell(stats: dict | None, seeds: int) -> str:
 def _true_sign_splits(run_dir: Path) -> dict:
     """Per point-set suffix ("" or "_goalbox"), the true LVs' ties and the negative share of
     the rest per run (experiments.lie_signs), from roa_points.npz; {} where there is none."""
-    import numpy as np
-
-    from experiments.lie_signs import boxes, sign_split
+    from experiments.lie_signs import load_lies, sign_split
 
     path = run_dir / "roa_points.npz"
     if not path.is_file():
         return {}
-    with np.load(path) as points:
-        if "lie_true" not in points:
-            return {}
-        return {("" if box == "main" else "_goalbox"): sign_split(lie) for box, lie in boxes(points, "true").items()}
+    try:
+        lies = load_lies(path, "true")
+    except ValueError as err:  # the tables come from roa.json: report without this sentence
+        print(f"warning: {err}; the report leaves out the ties", file=sys.stderr)
+        return {}
+    return {("" if box == "main" else "_goalbox"): sign_split(lie) for box, lie in lies.items()}
 
 
 def _ties_sentence(split: dict) -> str:

@@ -34,3 +34,17 @@ def test_cli_reads_both_boxes_and_names_a_missing_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "nowhere")])
     assert "roa_points.npz: missing" in capsys.readouterr().err
+
+
+def test_a_cut_short_roa_points_npz_is_named(tmp_path, capsys):
+    from experiments.paper import _true_sign_splits
+
+    (tmp_path / "runs.json").write_text(json.dumps([{"method": "sac", "seed": 0}]))
+    np.savez(tmp_path / "roa_points.npz", lie_true=np.zeros((1, 1000)))
+    data = (tmp_path / "roa_points.npz").read_bytes()
+    (tmp_path / "roa_points.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(SystemExit):
+        main([str(tmp_path)])
+    assert "roa_points.npz: unreadable" in capsys.readouterr().err
+    assert _true_sign_splits(tmp_path) == {}  # the report goes on without the ties, and says so
+    assert "roa_points.npz: unreadable" in capsys.readouterr().err

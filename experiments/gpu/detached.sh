@@ -1,7 +1,7 @@
 #!/bin/bash
 # The paper grid trained by ONE process that outlives the device calls, from the repo root:
-#   run(command="ENV=fetch_reach STEPS=320000 PRECISION=default EXPORT=1 bash experiments/gpu/detached.sh",
-#       carry=[".whl", ".xla_cache.tar"], timeout_s=600)
+#   run(command="ENV=fetch_reach STEPS=320000 PRECISION=default bash experiments/gpu/detached.sh",
+#       carry=[".whl"], timeout_s=600)
 # repeated back to back (within the machine's 30-s warm period) until it reports "finished".
 # The device tool kills what a command leaves running, except a process that started its own
 # session (setsid) and runs as root: that one runs on until the machine goes back. So the first
@@ -23,11 +23,13 @@
 # 2 x 90 s), which do not pause the training: a short call costs nothing but the few
 # seconds until the next one.
 # Fetch, 320k steps, 20 runs at 210-258 steps/s with TF32: about 21-25 min of training, which
-# fits a session's 30 device-minutes in three calls when the machine starts at once.
+# fits a session's 30 device-minutes when the machine starts at once (session 32, an H200:
+# 22:46 of training in four calls, 1,485 device seconds with the start).
 # .xla_cache.tar (git-ignored; each call returns xla_cache.tar, save it under that name) holds
 # compiled programs: carried, a machine of the same GPU kind and jax version skips compiling.
 # Session 14's, of the 20-run Fetch grid on an H200, is 10.6 MB: with the wheels (47 MB) and
-# the working tree (7.5 MB) it is just within the 64 MiB that travel.
+# the working tree (7.5 MB) it was just within the 64 MiB that travel; since session 32 the
+# tree (17.3 MB) leaves no room for it: carry .whl alone, and the first call compiles cold.
 # Each call's processes but the trainer take 10% of the GPU memory at most (setup.sh's
 # device probe and the exports, while the trainer holds its default 75%).
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1

@@ -29,6 +29,8 @@ def drift(metrics: list[dict], roa: dict) -> dict:
     if not in_training:
         raise ValueError(f"metrics.jsonl has no evaluation at step {step:,}, the step roa.json evaluated")
     runs = roa["runs"]
+    if not runs:
+        raise ValueError("roa.json holds no runs")
     keys = sorted(key for key in runs[0] if key.startswith("roa_")
                   and all(key in in_training.get(row["run"], {}) for row in runs))
     return {key: np.array([in_training[row["run"]][key] - row[key] for row in runs]) for key in keys}

@@ -39,29 +39,21 @@ def sign_split(lie: np.ndarray) -> dict:
         }
 
 
-def boxes(points: np.lib.npyio.NpzFile, estimator: str) -> dict:
-    """The LV arrays of the test-point sets that roa_points.npz holds: main, and goalbox where present."""
-    key = f"lie_{estimator}"
-    if key not in points:
-        raise ValueError(f"roa_points.npz has no {key!r} (evaluated without the {estimator} estimator?)")
-    out = {"main": points[key]}
-    if f"{key}_goalbox" in points:
-        out["goalbox"] = points[f"{key}_goalbox"]
-    return out
-
-
 def load_lies(path: Path, estimator: str) -> dict:
-    """`boxes` of the roa_points.npz at `path`, read in full; a ValueError naming the file
-    when it is missing, cut short or lacks the estimator."""
+    """The estimator's LV arrays from the roa_points.npz at `path`, by point set: main, and
+    goalbox where present; a ValueError naming the file when it is missing, cut short or
+    lacks the estimator."""
     if not path.is_file():
         raise ValueError(f"{path}: missing (run `sacla-jax evaluate {path.parent}` first)")
+    key = f"lie_{estimator}"
     try:
         with np.load(path) as points:
-            return {box: np.asarray(lie) for box, lie in boxes(points, estimator).items()}
+            if key not in points:
+                raise ValueError(f"{path}: no {key!r} (evaluated without the {estimator} estimator?)")
+            return {box: np.asarray(points[name]) for box, name in (("main", key), ("goalbox", f"{key}_goalbox"))
+                    if name in points}
     except (OSError, EOFError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: unreadable ({err})") from None
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
 
 
 def _range(values: np.ndarray) -> str:

@@ -21,6 +21,8 @@ def test_drift_pairs_each_run_at_roa_step_and_skips_keys_training_lacks():
     np.testing.assert_allclose(diffs["roa_wm_mean"], [1.5, -3.0])
     with pytest.raises(ValueError, match="no evaluation at step 30"):
         drift(metrics, _roa(step=30))
+    with pytest.raises(ValueError, match="no runs"):
+        drift(metrics, {"step": 20, "runs": []})
 
 
 def test_cli_prints_the_spread_and_names_a_missing_roa_json(tmp_path, capsys):

@@ -1,40 +1,39 @@
-# sacla-jax: every target that needs Python depends on the venv, so `make test` works on a
-# fresh clone. The venv is rebuilt only when pyproject.toml changes.
+# sacla-jax: every target that needs Python depends on the venv, so `make train` and
+# `make test` work on a fresh clone. The venv is rebuilt only when pyproject.toml changes.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+EXTRAS ?= test,tensorboard
 ENV ?= pendulum
 STEPS ?=
 SEEDS ?=
 METHODS ?=
 OUT ?=
-# evaluate/figures default to the run directory that `make paper ENV=...` writes
-RUN ?= runs/paper-$(ENV)
+# evaluate / figures / export: RUN=DIR, or (empty) the run directory under runs/ trained last
+RUN ?=
 TRAIN_ARGS := $(if $(STEPS),--steps $(STEPS)) $(if $(SEEDS),--seeds $(SEEDS)) \
               $(if $(METHODS),--methods $(METHODS)) $(if $(OUT),--out $(OUT))
 
-.PHONY: install test test-slow lint bench train evaluate figures paper part part-stop clean
+.PHONY: install test test-slow lint bench train evaluate figures export paper wheels clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
-	@echo ">> creating $(VENV) and installing sacla-jax with its test extra (about a minute)"
+	@echo ">> creating $(VENV) and installing sacla-jax with the extras $(EXTRAS) (a minute or two)"
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m pip install -q --upgrade pip
-	@$(PY) -m pip install -q -e '.[test,tensorboard]'
+	@$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	@touch $(STAMP)
 	@echo ">> environment ready"
 
 # Two workers, one test file each at a time: a file's compiled functions are module fixtures,
-# so splitting a file would compile them twice. 1.5x on 2 cores (5:18 -> 3:31, session 21).
-# TEST_WORKERS=0 runs in this process.
+# so splitting a file would compile them twice. TEST_WORKERS=0 runs in this process.
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
-# One process: its two learning tests keep both cores busy, and two workers took 24:18
-# against 24:10 (session 21).
+# One process: each of its learning tests keeps both cores busy.
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
@@ -53,17 +52,17 @@ evaluate: $(STAMP)
 figures: $(STAMP)
 	$(PY) -m sacla_jax plot $(RUN) $(ARGS)
 
+export: $(STAMP)
+	$(PY) -m sacla_jax export $(RUN) $(ARGS)
+
 paper: $(STAMP)
 	$(PY) -m experiments.paper --env $(ENV) $(ARGS)
 
-# The grid a part at a time (experiments/parts.py): `make part ENV=fetch_reach` starts,
-# detached, the chain that trains (or resumes), evaluates and archives each part left, one
-# after another; `make part-stop` stops it: the trainer checkpoints, nothing more starts.
-part: $(STAMP)
-	$(PY) -m experiments.parts next --start --chain --env $(ENV)
-
-part-stop: $(STAMP)
-	$(PY) -m experiments.parts stop --env $(ENV)
+# Wheels of the dependencies for a GPU host without network access that has its own JAX
+# (docs/devices.md): PYVER=3.12 by default, into .whl/.
+PYVER ?= 3.12
+wheels:
+	bash tools/offline_wheels.sh $(PYVER) .whl
 
 clean:
 	rm -rf $(VENV) *.egg-info

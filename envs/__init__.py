@@ -1,14 +1,16 @@
 """MJX ports of Gymnasium's InvertedPendulum-v4 and Gymnasium-Robotics' FetchReach.
 
 `envs.make(name)` returns a pure, jittable environment with brax's `Env` interface
-(`reset(rng) -> State`, `step(state, action) -> State`), actions in [-1, 1].
+(`reset(rng) -> State`, `step(state, action) -> State`), actions in [-1, 1], plus what
+the evaluation needs: `reset_to(obs)`, `equilibrium(obs)` and the ROA test points
+(`roa_point_sets`). This package imports nothing from sacla_jax.
 """
 
-from sacla_jax.xla_flags import set_default_xla_flags as _set_default_xla_flags
+from envs.quiet_import import import_mjx_quietly
 
-# Before jax starts its backends: see sacla_jax/xla_flags.py.
-_set_default_xla_flags()
+import_mjx_quietly()  # before brax, which imports mujoco.mjx too
 
-from envs.registry import ENV_NAMES, make  # noqa: E402
+from envs.registry import ENV_NAMES, env_class, make  # noqa: E402
+from envs.roa_points import PointSet  # noqa: E402
 
-__all__ = ["ENV_NAMES", "make"]
+__all__ = ["ENV_NAMES", "PointSet", "env_class", "make"]

@@ -41,12 +41,13 @@ from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
 
 from envs.newton import newton, spd_solve
+from envs.roa_points import PointSet
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets", "fetch")
 XML_PATH = os.path.join(ASSET_DIR, "reach.xml")
 
 N_SUBSTEPS = 20
-GPU_UNROLL = 5  # substeps per loop iteration on a GPU: 1.08x at 20 runs on an H100 (bench_gpu.md, session 12)
+GPU_UNROLL = 5  # substeps per loop iteration on a GPU: 1.08x at 20 runs on an H100 (docs/performance.md)
 MAX_EPISODE_STEPS = 50
 ACTION_SCALE = 0.05
 TARGET_RANGE = 0.15
@@ -424,7 +425,17 @@ def make_step(m: mujoco.MjModel, weld_jdot: bool = True, iterations: int = 3, ls
 class FetchReach(Env):
     """FetchReach as a brax Env on MJX. obs = [achieved_goal, desired_goal, observation]."""
 
+    name = "fetch_reach"
     max_episode_steps = MAX_EPISODE_STEPS
+    # The ROA test points (docs/method.md, "Evaluation"): gripper positions on a 17^3 grid within +-2 m
+    # of the goal (the paper's box, mostly out of the arm's reach), and the +-0.15 m box
+    # the goals are drawn from, where the arm can go. Figures draw the 3-D action arrows
+    # on an 8^3 grid of the main box (the paper's Fig. 1).
+    roa_box = 2.0
+    roa_points_per_axis = 17
+    goal_box = TARGET_RANGE
+    arrow_points_per_axis = 8
+    roa_figure = "arrows"
 
     def __init__(self, reward_type: str = "sparse", contacts: str = "table",
                  iterations: int = 3, ls_iterations: int = 1, weld_jdot: bool = True,
@@ -581,6 +592,29 @@ class FetchReach(Env):
         goal = obs[..., 3:6]
         return (obs.at[..., 0:3].set(goal).at[..., 6:9].set(goal)
                 .at[..., 11:16].set(0.0))
+
+    def roa_goal(self) -> np.ndarray:
+        """The fixed goal of the ROA grids: the centre of the goal distribution, i.e. the
+        initial gripper position (goals are drawn as that + U(-0.15, 0.15)^3)."""
+        return np.asarray(self.initial_gripper_xpos, np.float32)
+
+    def roa_point_sets(self, box: float | None = None, points_per_axis: int | None = None) -> dict:
+        """{name: PointSet}: "main" (+-box, default 2 m) and, unless a box is given, the
+        +-0.15 m "goalbox"."""
+        n = self.roa_points_per_axis if points_per_axis is None else points_per_axis
+        goal = tuple(float(c) for c in self.roa_goal())
+        main = self.roa_box if box is None else box
+        sets = {"main": PointSet("main", float(main), n, self.grid_observations(goal, main, n), goal)}
+        if box is None:
+            points = self.grid_observations(goal, self.goal_box, n)
+            sets["goalbox"] = PointSet("goalbox", self.goal_box, n, points, goal)
+        return sets
+
+    def figure_point_sets(self, box: float | None = None) -> dict:
+        """{name: PointSet} evaluated for the figures only: the arrows of the paper's Fig. 1."""
+        main = self.roa_box if box is None else box
+        n, goal = self.arrow_points_per_axis, tuple(float(c) for c in self.roa_goal())
+        return {"arrows": PointSet("arrows", float(main), n, self.grid_observations(goal, main, n), goal)}
 
     def grid_observations(self, goal, half_width: float, points_per_axis: int) -> jax.Array:
         """(n^3, 16) observations: grip positions on a regular grid of +-half_width around

@@ -20,6 +20,7 @@ from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import support as mjx_support
 
 from envs.newton import newton, spd_solve
+from envs.roa_points import PointSet
 
 XML_PATH = Path(__file__).parent / "assets" / "pendulum" / "inverted_pendulum.xml"
 
@@ -34,6 +35,7 @@ def _drop_factor(d):
 class InvertedPendulum(Env):
     """InvertedPendulum-v4 on MJX. Equilibrium g: theta = theta_dot = 0, cart kept as is."""
 
+    name = "pendulum"
     max_episode_steps = 1000
     frame_skip = 2
     theta_limit = 0.2
@@ -42,6 +44,11 @@ class InvertedPendulum(Env):
     # Observation columns that define the equilibrium (theta, theta_dot); the cart position
     # and velocity are not part of the task, so g keeps them from the state itself.
     equilibrium_columns = (1, 3)
+    # The paper's ROA test points: a 71 x 71 grid over (theta, theta_dot) in [-2, 2]^2, cart
+    # at rest at 0; figures draw them as a phase plot.
+    roa_box = 2.0
+    roa_points_per_axis = 71
+    roa_figure = "phase"
 
     def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled",
                  loops: bool | None = None):
@@ -195,6 +202,15 @@ class InvertedPendulum(Env):
     def equilibrium(self, obs: jax.Array) -> jax.Array:
         """The goal state g for `obs`: theta = theta_dot = 0, cart position/velocity kept."""
         return jnp.asarray(obs).at[..., jnp.array(self.equilibrium_columns)].set(0.0)
+
+    def roa_point_sets(self, box: float | None = None, points_per_axis: int | None = None) -> dict:
+        """{"main": PointSet} of the (theta, theta_dot) grid (default the paper's)."""
+        box = self.roa_box if box is None else box
+        n = self.roa_points_per_axis if points_per_axis is None else points_per_axis
+        return {"main": PointSet("main", float(box), n, self.grid_observations(box, n))}
+
+    def figure_point_sets(self, box: float | None = None) -> dict:
+        return {}
 
     def grid_observations(self, half_width: float = 2.0, points_per_axis: int = 71) -> jax.Array:
         """Regular (theta, theta_dot) grid, cart at rest at 0: the paper's ROA test points."""

@@ -9,10 +9,14 @@ _REGISTRY = {
 ENV_NAMES = tuple(_REGISTRY)
 
 
-def make(name: str, **kwargs):
-    """Build the environment called `name` (one of ENV_NAMES)."""
+def env_class(name: str):
+    """The environment class called `name` (one of ENV_NAMES), without building it."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}")
     module_name, class_name = _REGISTRY[name]
-    cls = getattr(importlib.import_module(module_name), class_name)
-    return cls(**kwargs)
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def make(name: str, **kwargs):
+    """Build the environment called `name` (one of ENV_NAMES)."""
+    return env_class(name)(**kwargs)

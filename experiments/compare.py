@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sacla_jax.checkpoint import read_json
-from sacla_jax.config import ConfigError
+from sacla_jax.core.config import ConfigError
 from sacla_jax.plots import read_metrics
+from sacla_jax.rundir.files import read_json
 
 ESTIMATORS = ("roa_wm_sample", "roa_wm_mean", "roa_true")
 # Fetch's evaluations also carry the +-0.15 m goal box, as roa_<estimator>_goalbox

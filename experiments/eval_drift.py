@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sacla_jax.checkpoint import read_json, read_metrics
-from sacla_jax.config import ConfigError
+from sacla_jax.core.config import ConfigError
+from sacla_jax.rundir.files import read_json, read_metrics
 
 
 def drift(metrics: list[dict], roa: dict) -> dict:

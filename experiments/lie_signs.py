@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sacla_jax.checkpoint import read_json
-from sacla_jax.config import ConfigError
+from sacla_jax.core.config import ConfigError
+from sacla_jax.rundir.files import read_json
 
 ESTIMATORS = ("true", "wm_mean", "wm_sample")
 

@@ -5,7 +5,7 @@
   python -m experiments.paper --env pendulum --report-only runs/paper-pendulum
 
 Writes experiments/results/<env>.md: our ROA % by all three estimators beside the paper's
-numbers (SPEC section 5), with the hardware, the wall time and the exact command.
+numbers, with the hardware, the wall time and the exact command.
 """
 
 from __future__ import annotations
@@ -18,8 +18,20 @@ import statistics
 import sys
 from pathlib import Path
 
+import jax
+from PIL import Image
+
+import sacla_jax
+from experiments.lie_signs import load_lies, sign_split
+from sacla_jax.cli import main as cli
+from sacla_jax.core.config import preset
+from sacla_jax.eval.roa import REACH_TOL, TINY_LV, TINY_LV_WARN
+from sacla_jax.plots import read_metrics
+from sacla_jax.rundir.segments import describe, read_segments, untimed, untimed_text
+from sacla_jax.train import train
+
 HERE = Path(__file__).parent
-PAPER = {  # ROA %, mean +- std over seeds (paper Figs. 1-2, SPEC section 5)
+PAPER = {  # ROA %, mean +- std (the paper's Figs. 1-2)
     "pendulum": {
         "sacla:0.5": (85.60, 1.00),
         "sacla:1": (76.20, 0.82),
@@ -43,13 +55,11 @@ FIGURES = {
 STD_NOTE = (
     "+- is the sample std (ddof=1) over our training seeds. The paper describes its +- as the std of "
     "the ROA % over intervals of 10k steps (its second metric) and its Fig. 3 bars as over 15 test "
-    "seeds; SPEC section 5 reads them as over seeds. The two spreads need not measure the same thing."
+    "seeds; we read them as over seeds. The two spreads need not measure the same thing."
 )
 
 
 def grid_config(env: str, steps: int | None):
-    from sacla_jax.config import preset
-
     spec = json.loads((HERE / "configs" / f"{env}.json").read_text())
     spec["methods"] = tuple(spec["methods"])
     if steps is not None:
@@ -68,8 +78,6 @@ def _cell(stats: dict | None, seeds: int) -> str:
 def _true_sign_splits(run_dir: Path) -> dict:
     """Per point-set suffix ("" or "_goalbox"), the true LVs' ties and the negative share of
     the rest per run (experiments.lie_signs), from roa_points.npz; {} where there is none."""
-    from experiments.lie_signs import load_lies, sign_split
-
     path = run_dir / "roa_points.npz"
     if not path.is_file():
         return {}
@@ -95,10 +103,8 @@ def _ties_sentence(split: dict) -> str:
 
 def _rounding_level_note(roa: dict, splits: dict | None = None) -> list[str]:
     """A paragraph for each point set where most runs' true LVs are rounding-level
-    (`tiny_lv_*`, sacla_jax.roa.TINY_LV): the ROA % there counts signs of rounding. With
+    (`tiny_lv_*`, sacla_jax.eval.roa.TINY_LV): the ROA % there counts signs of rounding. With
     `splits` (_true_sign_splits), it says how many are exact ties and how the rest split."""
-    from sacla_jax.roa import TINY_LV, TINY_LV_WARN
-
     def span(vals):
         low, high = f"{min(vals):.0f}", f"{max(vals):.0f}"
         return low if low == high else f"{low}-{high}"
@@ -123,8 +129,6 @@ def _rounding_level_note(roa: dict, splits: dict | None = None) -> list[str]:
 
 def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str:
     """How long training took and in how many programs, or where it stopped."""
-    from sacla_jax.segments import describe, read_segments
-
     runs = len(config["methods"]) * config["seeds"]
     merged_path = run_dir / "merged_from.json"
     if merged_path.is_file():  # `sacla-jax merge` joined parts trained as separate programs
@@ -151,8 +155,6 @@ def _timing(run_dir: Path, roa: dict, config: dict, summary: dict | None) -> str
 def _untimed_parts(summary: dict) -> str:
     """', a lower bound: ...' naming each part whose segments leave steps without a timing
     record (its summed wall time leaves their time out), or ''."""
-    from sacla_jax.segments import untimed, untimed_text
-
     missing = [f"{Path(part['path']).name}'s {untimed_text(gaps)}" for part in summary.get("parts", [])
                if (gaps := untimed(part["summary"].get("segments", [])))]
     return f", a lower bound: {'; '.join(missing)}" if missing else ""
@@ -186,8 +188,6 @@ def _tables(env: str, roa: dict) -> list[str]:
 
 def _unreached_notes(roa: dict) -> list[str]:
     """Fetch: a note per point set where the arm does not settle where the grid asks."""
-    from sacla_jax.roa import REACH_TOL
-
     lines = []
     for suffix, name in (("", "main"), ("_goalbox", "goal box")):
         unreached = [row[f"unreached{suffix}"] for row in roa["runs"] if row.get(f"unreached{suffix}") is not None]
@@ -303,8 +303,6 @@ def _failed_note(summary: dict | None) -> list[str]:
 def write_report(env: str, run_dir: Path, results: Path, command: str, hardware: str,
                  train_command: str | None = None, scope: str | None = None) -> str:
     """`results` (markdown) from run_dir's roa.json, config and timing, with its figures beside it."""
-    from sacla_jax.plots import read_metrics
-
     roa = json.loads((run_dir / "roa.json").read_text())
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
@@ -351,10 +349,7 @@ def write_report(env: str, run_dir: Path, results: Path, command: str, hardware:
 
 def copy_figures(src: Path, dst: Path) -> None:
     """The run's figures beside the report, PNGs as 256-colour palette images: a third of
-    matplotlib's RGBA size and alike to the eye. The repository's working tree travels to
-    the GPU machine beside the wheels, within 64 MiB, and these figures are most of it."""
-    from PIL import Image
-
+    matplotlib's RGBA size and alike to the eye, so the committed figures stay small."""
     dst.mkdir(parents=True)
     for path in sorted(src.iterdir()):
         if path.suffix == ".png":
@@ -397,18 +392,13 @@ def main(argv=None) -> int:
                         help="with --report-only: the command that trained and evaluated RUN (recorded)")
     args = parser.parse_args(argv)
     args.env = _env_of(parser, args)
-    import jax
-
-    from sacla_jax.cli import main as cli
-
+    sacla_jax.configure()
     command = "python -m experiments.paper " + shlex.join(argv if argv is not None else sys.argv[1:])
     device = jax.devices()[0]
     hardware = args.hardware or f"{device.platform} {device.device_kind}"
     results = args.results or HERE / "results" / f"{args.env}.md"
     run_dir = args.report_only
     if run_dir is None:
-        from sacla_jax.run import train
-
         run_dir = args.out or Path("runs") / f"paper-{args.env}"
         config = grid_config(args.env, args.steps)
         resume = (run_dir / "config.json").is_file() and not (run_dir / "summary.json").is_file()

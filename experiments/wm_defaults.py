@@ -14,9 +14,10 @@ import numpy as np
 import optax
 
 import envs
+import sacla_jax
 from envs.wrappers import AutoReset
-from sacla_jax.networks import WorldModel
-from sacla_jax.world_model import gaussian_nll
+from sacla_jax.core.networks import WorldModel
+from sacla_jax.core.world_model import gaussian_nll
 
 CANDIDATES = (("authors: 1x16 ReLU, lr 3e-5", (16,), 3e-5), ("ours: 64-64 ReLU, lr 1e-3", (64, 64), 1e-3))
 CHECKPOINTS = (3_000, 20_000, 200_000)
@@ -64,6 +65,7 @@ def fit(data, hidden, lr):
 
 
 def main():
+    sacla_jax.configure()
     data = collect(AutoReset(envs.make("pendulum")), jax.random.PRNGKey(0), TRAIN + HELD_OUT)
     print("one-step error in % of the spread of x, theta, x_dot, theta_dot")
     for name, hidden, lr in CANDIDATES:

@@ -1,16 +1,31 @@
-"""sacla-jax: SACLA (neural Lyapunov functions with self-supervised RL) in JAX/Flax on MJX."""
+"""sacla-jax: SACLA (neural Lyapunov functions with self-supervised RL) in JAX/Flax on MJX.
 
-from sacla_jax.xla_flags import set_default_xla_flags as _set_default_xla_flags
+  import sacla_jax
+  sacla_jax.configure()                       # XLA/JAX settings, before any JAX computation
+  model = sacla_jax.load("runs/x/export", run=0)
+"""
 
-# Before jax starts its backends: see sacla_jax/xla_flags.py.
-_set_default_xla_flags()
+from importlib import metadata
+
+try:
+    __version__ = metadata.version("sacla-jax")
+except metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 
-def load(path, run: int = 0):
-    """Load an exported model: returns Model(policy(obs), V(obs), wm(obs, act))."""
-    from sacla_jax.export import load as _load
+def __getattr__(name):
+    # Imported when first asked for, so that `import sacla_jax` (and any of its small modules,
+    # such as the run lock) stays cheap: `load` pulls in orbax, Flax and the envs, and
+    # `configure` JAX.
+    if name == "configure":
+        from sacla_jax.settings import configure
 
-    return _load(path, run)
+        return configure
+    if name == "load":
+        from sacla_jax.rundir.export import load
+
+        return load
+    raise AttributeError(f"module 'sacla_jax' has no attribute {name!r}")
 
 
-__all__ = ["load"]
+__all__ = ["__version__", "configure", "load"]

@@ -27,13 +27,17 @@ import time
 import jax
 import jax.numpy as jnp
 
-import envs  # noqa: F401  (XLA flags before jax starts)
-from sacla_jax.config import SAC_DTYPES, preset
-from sacla_jax.trainer import make_train, run_keys
+import envs
+from sacla_jax import settings
+from sacla_jax.core.buffer import buffer_sample
+from sacla_jax.core.config import SAC_DTYPES, preset
+from sacla_jax.core.trainer import make_train, run_keys
 
 
-def matmul_peak_flops(n: int = 1024 if jax.default_backend() == "cpu" else 8192, reps: int = 20) -> float:
-    """Measured float32 matmul FLOP/s of one device (median of reps)."""
+def matmul_peak_flops(n: int | None = None, reps: int = 20) -> float:
+    """Measured float32 matmul FLOP/s of one device (median of reps), n x n (default 1024 on
+    a CPU, 8192 on an accelerator)."""
+    n = n or (1024 if jax.default_backend() == "cpu" else 8192)
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
@@ -95,8 +99,6 @@ def bench_env(name: str, batch_sizes=(1, 16, 64, 256), steps: int = 200) -> list
 
 def update_flops(trainer, state) -> float:
     """FLOPs of one run's gradient step (XLA cost analysis; loops would hide them)."""
-    from sacla_jax.buffer import buffer_sample
-
     one = jax.tree_util.tree_map(lambda x: x[0], state.runs)
     batch = buffer_sample(one.buffer, one.key, trainer.config.batch_size)
     compiled = jax.jit(trainer.update).lower(one.learner, batch, one.hp, one.key).compile()
@@ -246,13 +248,14 @@ def _train_rows(names: list[str], args, peak: float) -> list[dict]:
             print(f"- {row['env']}, {row['runs']} runs: the timed chunks spread {row['chunk_spread']:.0%} "
                   "(slowest - fastest, of the median): something disturbed it partway; repeat the row")
         if row["compiler_options"]:
-            print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/xla_flags.py)")
+            print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/settings.py)")
     return rows
 
 
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    settings.configure(compile_cache=False)  # compile times are part of what it measures
     names = [n for n in args.envs.split(",") if n]
     unknown = sorted(set(names) - set(envs.ENV_NAMES))
     if unknown or not names:

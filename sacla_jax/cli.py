@@ -3,8 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+
+from sacla_jax import settings
+from sacla_jax.core.config import ConfigError, parse_methods, preset
+from sacla_jax.eval.roa import ESTIMATORS
+from sacla_jax.evaluate import EvalSettings, check_evaluation_of, evaluate_run, format_table
+from sacla_jax.plots import plot_run
+from sacla_jax.rundir.export import export_run
+from sacla_jax.rundir.files import RunFileError
+from sacla_jax.rundir.layout import RunDirError
+from sacla_jax.rundir.merge import describe, merge_dirs
+from sacla_jax.train import train
 
 EXAMPLES = """examples:
   sacla-jax train --env pendulum                       # SACLA beta=0.5, 1 seed, 200k steps
@@ -71,8 +83,6 @@ FLAG_FIELDS = {"env": "--env", "methods": "--methods", "seeds": "--seeds", "seed
 def _parse_value(text: str):
     """JSON (numbers, lists, strings in quotes), else a float such as nan or inf, else the
     text itself (a bare string such as nlf_form=quadratic)."""
-    import json
-
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
@@ -84,9 +94,6 @@ def _parse_value(text: str):
 
 
 def cmd_train(args) -> int:
-    from sacla_jax.config import ConfigError, parse_methods, preset
-    from sacla_jax.run import train
-
     if args.resume is not None:
         # the run continues with its own config.json: a flag given beside --resume would be ignored
         given = [flag for flag, dest in RESUME_FIXES.items() if getattr(args, dest) != TRAIN_DEFAULTS[dest]]
@@ -161,17 +168,117 @@ def _merge_parser(sub) -> None:
 
 
 def cmd_merge(args) -> int:
-    from sacla_jax.merge import describe, merge_dirs
-
     print(describe(merge_dirs(args.out, args.runs, overwrite=args.overwrite)))
     return 0
 
 
 def cmd_export(args) -> int:
-    from sacla_jax.export import export_run
-
     out = export_run(args.run, args.out, args.checkpoint)
     print(f"exported {args.run} to {out}; load it with sacla_jax.load({str(out)!r}, run=0)")
+    return 0
+
+
+def _register_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sacla-jax evaluate runs/paper\n"
+        "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n"
+        "  sacla-jax evaluate runs/paper --eq-radius 1e-3 --out runs/paper/eval_eq1mm   # keeps RUN/roa.json\n"
+        "  sacla-jax plot runs/paper --evaluation runs/paper/eval_eq1mm\n",
+        help="ROA %% of every run by WM samples, WM mean and the true simulator -> RUN/roa.json",
+    )
+    p.add_argument(
+        "run", type=Path, help="run directory (with checkpoints, or only the export/ of `sacla-jax export`)"
+    )
+    p.add_argument(
+        "--points", type=int, default=None, help="grid points per axis (default: pendulum 71, fetch 17)"
+    )
+    p.add_argument(
+        "--box",
+        type=float,
+        default=None,
+        help="half width of the test box (default 2; fetch also reports the 0.15 goal box)",
+    )
+    p.add_argument(
+        "--estimators",
+        default="wm_sample,wm_mean,true",
+        help="comma list of wm_sample, wm_mean, true (default all three)",
+    )
+    p.add_argument("--checkpoint", type=int, default=None, metavar="STEP", help="step (default latest)")
+    p.add_argument(
+        "--samples", type=int, default=None, metavar="K", help="WM draws per point (default lie_samples)"
+    )
+    p.add_argument(
+        "--eq-radius", type=float, default=None, metavar="R",
+        help="sublevel estimate: leave out the points whose state lies within R of the equilibrium "
+        "(default 1e-6, the equilibrium alone; Fetch's goal point settles about 0.3 mm from it)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="key for the WM draws and the episode (default 0)")
+    p.add_argument("--surface-samples", type=int, default=100, help="WM draws per step for Fig. 4")
+    p.add_argument("--surface-steps", type=int, default=None, help="episode steps for Fig. 4 (default 100)")
+    p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR",
+        help="write roa.json and roa_points.npz into DIR (created) instead of RUN, so an evaluation "
+        "with other settings leaves RUN's own in place (default RUN, whose earlier evaluation it replaces)",
+    )
+    p.set_defaults(func=cmd_evaluate)
+
+
+def _register_plot(sub) -> None:
+    q = sub.add_parser(
+        "plot",
+        help="draw the paper's figures from RUN/roa.json -> RUN/figures/",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sacla-jax plot runs/paper\n  sacla-jax plot runs/paper --out figs --estimator wm_mean\n",
+    )
+    q.add_argument("run", type=Path, help="run directory (run `sacla-jax evaluate RUN` first)")
+    q.add_argument(
+        "--evaluation", type=Path, default=None, metavar="DIR",
+        help="the folder of `sacla-jax evaluate RUN --out DIR` to draw from (default RUN); the "
+        "training curves still come from RUN/metrics.jsonl",
+    )
+    q.add_argument("--out", type=Path, default=None, help="figure folder (default EVALUATION/figures, "
+                   "so RUN/figures without --evaluation)")
+    q.add_argument(
+        "--estimator", default="wm_sample", help="estimator that colours Fig. 1 and 2 (default wm_sample)"
+    )
+    q.set_defaults(func=cmd_plot)
+
+
+
+def cmd_evaluate(args) -> int:
+    opts = EvalSettings(points_per_axis=args.points, box=args.box, estimators=args.estimators,
+                        checkpoint=args.checkpoint, num_samples=args.samples, seed=args.seed,
+                        eq_radius=args.eq_radius, surface=not args.no_surface,
+                        surface_samples=args.surface_samples, surface_steps=args.surface_steps)
+    result = evaluate_run(args.run, opts, out_dir=args.out, log=lambda *a: print(*a, file=sys.stderr))
+    print(format_table(result))
+    out = args.out or Path(args.run)
+    print(f"wrote {out / 'roa.json'} and {out / 'roa_points.npz'}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    run = Path(args.run)
+    if not (run / "runs.json").is_file():
+        raise ConfigError(f"RUN: {run} has no runs.json, so it is not a run directory")
+    if args.estimator not in ESTIMATORS:
+        raise ConfigError(f"--estimator: {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    if args.evaluation is not None:
+        if not (args.evaluation / "roa.json").is_file():
+            raise ConfigError(f"--evaluation: {args.evaluation} has no roa.json; write one with "
+                              f"`sacla-jax evaluate {run} --out {args.evaluation}`")
+        check_evaluation_of(run, args.evaluation)  # a copy of RUN, or RUN itself, is fine
+    paths = plot_run(run, args.out, estimator=args.estimator, log=print, evaluation_dir=args.evaluation)
+    if not paths:
+        raise ConfigError(
+            f"RUN: nothing to plot in {run}: no roa.json and no roa_* rows in metrics.jsonl; "
+            f"run `sacla-jax evaluate {run}` first"
+        )
+    for path in paths:
+        print(path)
     return 0
 
 
@@ -195,15 +302,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="export folder (default RUN/export)")
     p.add_argument("--checkpoint", type=int, default=None, help="step to export (default latest)")
     _merge_parser(sub)
-    _add_optional_commands(sub)
+    _register_evaluate(sub)
+    _register_plot(sub)
     args = parser.parse_args(argv)
-    from sacla_jax.checkpoint import CheckpointError
-    from sacla_jax.config import ConfigError
-    from sacla_jax.run import RunDirError
-
+    settings.configure()
     try:
         return args.func(args) if hasattr(args, "func") else _dispatch(args)
-    except (ConfigError, CheckpointError, RunDirError, FileExistsError) as err:
+    except (ConfigError, RunFileError, RunDirError, settings.SettingsError, FileExistsError) as err:
         print(f"sacla-jax {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -213,15 +318,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args) -> int:
     return {"train": cmd_train, "export": cmd_export, "merge": cmd_merge}[args.command](args)
-
-
-def _add_optional_commands(sub) -> None:
-    """evaluate / plot live in their own modules; registered when present."""
-    try:
-        from sacla_jax import evaluate_cli
-    except ImportError:
-        return
-    evaluate_cli.register(sub)
 
 
 if __name__ == "__main__":

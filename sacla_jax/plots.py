@@ -27,8 +27,11 @@ from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 
-from sacla_jax.checkpoint import points_mismatch, read_json  # noqa: E402
-from sacla_jax.checkpoint import read_metrics as _read_metrics  # noqa: E402
+import envs  # noqa: E402
+from sacla_jax.core.config import ConfigError  # noqa: E402
+from sacla_jax.eval.roa import FLAT_V_SPREAD, REACH_TOL, TINY_LV, TINY_LV_WARN, flatness  # noqa: E402
+from sacla_jax.rundir.files import points_mismatch, read_json  # noqa: E402
+from sacla_jax.rundir.files import read_metrics as _read_metrics  # noqa: E402
 
 COLUMN_WIDTH = 3.4  # inches
 DPI = 200
@@ -294,8 +297,6 @@ def value_surface(surface: dict, title: str, path: Path) -> Path:
 
 def _flat_note(v) -> str:
     """"V flat: ..." when V's spread is below roa.FLAT_V_SPREAD of its median, else ""."""
-    from sacla_jax.roa import FLAT_V_SPREAD, flatness
-
     spread = flatness(v, {})["v_spread"]
     if np.isfinite(spread) and spread < FLAT_V_SPREAD:
         return f"V flat: max - min = {spread:.1e} of its median, its LV rounding-level"
@@ -350,7 +351,6 @@ def lie_scatter(wm_lies: dict, true_lies: dict, titles: dict, path: Path, estima
 def _true_lie_caption(result: dict) -> str:
     """Fig. 5's warnings from roa.json's per-run rows (main point set): how many true LVs
     are rounding-level (tiny_lv_true) and how many points the arm does not reach."""
-    from sacla_jax.roa import REACH_TOL, TINY_LV, TINY_LV_WARN
 
     def span(key):
         vals = [row[key] for row in result.get("runs", []) if row.get(key) is not None]
@@ -369,8 +369,6 @@ def _true_lie_caption(result: dict) -> str:
 
 
 def read_metrics(path: Path) -> list[dict]:
-    from sacla_jax.config import ConfigError
-
     return _read_metrics(path, ConfigError, "RUN: ")
 
 
@@ -382,8 +380,6 @@ def plot_run(
     figures come from `evaluation_dir`'s roa.json and roa_points.npz (default `run_dir`),
     the training curves from `run_dir`'s metrics.jsonl; `out_dir` defaults to
     `evaluation_dir`/figures."""
-    from sacla_jax.config import ConfigError
-
     run_dir = Path(run_dir)
     ev = run_dir if evaluation_dir is None else Path(evaluation_dir)
     label = "RUN: " if evaluation_dir is None else "--evaluation: "
@@ -405,8 +401,9 @@ def plot_run(
 
 
 def _point_figures(result: dict, data: dict, out: Path, estimator: str) -> list[Path]:
-    """Fig. 2 (pendulum phase plot) or Fig. 1 (Fetch arrows), by the first seed of each method;
-    the requested estimator's LV, else the first one the evaluation has."""
+    """Fig. 2 (a phase plot: the pendulum) or Fig. 1 (3-D action arrows: Fetch), as the env
+    says (its roa_figure), by the first seed of each method; the requested estimator's LV,
+    else the first one the evaluation has."""
     first = _first_runs(data["run_method"])
     est = estimator if f"lie_{estimator}" in data else next(
         (e for e in ("wm_sample", "wm_mean", "true") if f"lie_{e}" in data), None
@@ -419,10 +416,11 @@ def _point_figures(result: dict, data: dict, out: Path, estimator: str) -> list[
     main_n = result["point_sets"].get("main", {}).get("n", len(data["points"]))
     caption = (f"Each panel: the first seed of its method. Titles: ROA % ({est}) on the "
                f"{main_n:,} test points, mean $\\pm$ s.d. over {_seed_count(stats)}.")
-    if result["env"] == "pendulum":
+    figure = envs.env_class(result["env"]).roa_figure
+    if figure == "phase":
         lies = {m: data[f"lie_{est}"][r] for m, r in first.items()}
         return [phase_plot(data["points"], lies, titles, out / "fig2_pendulum_phase.png", est, caption)]
-    if result["env"] == "fetch_reach":
+    if figure == "arrows":
         sfx = "_arrows" if f"lie_{est}_arrows" in data else ""
         lies = {m: data[f"lie_{est}{sfx}"][r] for m, r in first.items()}
         acts = {m: data[f"action{sfx}"][r] for m, r in first.items()}

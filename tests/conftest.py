@@ -3,7 +3,10 @@
 import jax
 import pytest
 
-import envs  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+import envs
+import sacla_jax
+
+sacla_jax.configure()  # before any JAX computation: one CPU device per core, as the CLI has
 
 
 @pytest.fixture(scope="session")
@@ -43,8 +46,8 @@ TINY = dict(
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """A finished run directory: sac and sacla:0.5 x 2 seeds, 300 steps (read-only for tests)."""
-    from sacla_jax.config import preset
-    from sacla_jax.run import train
+    from sacla_jax.core.config import preset
+    from sacla_jax.train import train
 
     out = tmp_path_factory.mktemp("runs") / "tiny"
     config = preset("pendulum", methods=("sac", "sacla:0.5"), seeds=2, **TINY)
@@ -61,7 +64,7 @@ def lock_holder():
     import sys
 
     script = ("import sys, time\n"
-              "from sacla_jax.run_lock import hold\n"
+              "from sacla_jax.rundir.lock import hold\n"
               "with hold(sys.argv[1], RuntimeError, role=sys.argv[2]):\n"
               "    print('held', flush=True)\n"
               "    time.sleep(120)\n")

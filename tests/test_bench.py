@@ -3,7 +3,7 @@
 import pytest
 
 from sacla_jax.bench import bench_config
-from sacla_jax.config import ConfigError, preset
+from sacla_jax.core.config import ConfigError, preset
 
 
 @pytest.mark.parametrize("env", ["pendulum", "fetch_reach"])

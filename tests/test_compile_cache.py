@@ -8,35 +8,43 @@ from pathlib import Path
 
 import pytest
 
-from sacla_jax.run import compile_cache_folder
-
 REPO = Path(__file__).resolve().parents[1]
+CACHE_VARS = ("JAX_COMPILATION_CACHE_DIR", "JAX_ENABLE_COMPILATION_CACHE", "XDG_CACHE_HOME")
 
 
-def test_cache_folder_default_override_and_off(tmp_path):
-    assert compile_cache_folder({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "sacla_jax" / "xla"
-    assert compile_cache_folder({"SACLA_JAX_CACHE": "on", "XDG_CACHE_HOME": str(tmp_path)}) == (
-        tmp_path / "sacla_jax" / "xla"
-    )
-    assert compile_cache_folder({"SACLA_JAX_CACHE": str(tmp_path / "c")}) == tmp_path / "c"
-    for off in ("off", "OFF", "0", "none", "false"):
-        assert compile_cache_folder({"SACLA_JAX_CACHE": off}) is None
-    assert compile_cache_folder({}) == Path.home() / ".cache" / "sacla_jax" / "xla"
+def _in_a_process(code: str, env: dict) -> subprocess.CompletedProcess:
+    """Run `code` in a fresh Python (jax's config is per process), with `env` only for the
+    cache variables."""
+    base = {k: v for k, v in os.environ.items() if k not in CACHE_VARS}
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**base, **env}, capture_output=True,
+                          text=True, timeout=120)
+
+
+SHOW = "import jax, sacla_jax.settings as s; print(s.enable_compile_cache(), jax.config.jax_compilation_cache_dir)"
+
+
+def test_cache_folder_default_the_users_own_and_off(tmp_path):
+    proc = _in_a_process(SHOW, {"XDG_CACHE_HOME": str(tmp_path)})
+    ours = tmp_path / "sacla_jax" / "xla"
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(ours), str(ours)] and ours.is_dir()
+    theirs = tmp_path / "mine"
+    proc = _in_a_process(SHOW, {"XDG_CACHE_HOME": str(tmp_path), "JAX_COMPILATION_CACHE_DIR": str(theirs)})
+    assert proc.stdout.split() == [str(theirs), str(theirs)], proc.stderr  # the user's folder is kept
+    for off in ("false", "0", "off"):
+        proc = _in_a_process(SHOW, {"XDG_CACHE_HOME": str(tmp_path), "JAX_ENABLE_COMPILATION_CACHE": off})
+        assert proc.stdout.split()[0] == "None", proc.stderr
 
 
 def test_unusable_cache_folder_is_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    env = {"SACLA_JAX_CACHE": str(blocker / "xla")}
-    proc = subprocess.run(
-        [sys.executable, "-c", "from sacla_jax.run import enable_compile_cache; enable_compile_cache()"],
-        cwd=REPO, env={**_base_env(), **env}, capture_output=True, text=True, timeout=120,
-    )
-    assert proc.returncode != 0 and "SACLA_JAX_CACHE: cannot create the compile-cache folder" in proc.stderr
+    proc = _in_a_process(SHOW, {"JAX_COMPILATION_CACHE_DIR": str(blocker / "xla")})
+    assert proc.returncode != 0 and "JAX_COMPILATION_CACHE_DIR: cannot create the compile-cache folder" in proc.stderr
 
 
 def _base_env():
-    return {k: v for k, v in os.environ.items() if k != "SACLA_JAX_CACHE"}
+    return {k: v for k, v in os.environ.items() if k not in CACHE_VARS}
 
 
 ARGS = [
@@ -50,7 +58,7 @@ ARGS = [
 @pytest.mark.slow
 def test_second_run_hits_the_cache_and_matches(tmp_path):
     cache = tmp_path / "cache"
-    env = {**_base_env(), "SACLA_JAX_CACHE": str(cache)}
+    env = {**_base_env(), "JAX_COMPILATION_CACHE_DIR": str(cache)}
 
     # jax logs each persistent-cache hit and miss at debug level for this module
     env["JAX_DEBUG_LOG_MODULES"] = "jax._src.compiler"

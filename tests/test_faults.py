@@ -56,7 +56,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
     victim.send_signal(signal.SIGKILL)
     victim.wait()
 
-    from sacla_jax.checkpoint import latest_step
+    from sacla_jax.rundir.checkpoint import latest_step
 
     step = latest_step(tmp_path / "killed" / "checkpoints")
     assert step is not None and step < 2000
@@ -86,7 +86,7 @@ def test_stop_signal_saves_a_checkpoint_and_exits_cleanly(tmp_path, signum):
     assert proc.returncode == 0, output
     assert "interrupted at step" in output and "--resume" in output
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    from sacla_jax.checkpoint import latest_step
+    from sacla_jax.rundir.checkpoint import latest_step
 
     assert latest_step(out / "checkpoints") == rows[-1]["step"] < 4000
     assert not (out / "summary.json").exists()
@@ -94,8 +94,8 @@ def test_stop_signal_saves_a_checkpoint_and_exits_cleanly(tmp_path, signum):
 
 SHARD_SCRIPT = """
 import sys, numpy as np, jax
-from sacla_jax.config import preset
-from sacla_jax.trainer import make_train, run_keys
+from sacla_jax.core.config import preset
+from sacla_jax.core.trainer import make_train, run_keys
 config = preset("pendulum", methods=("sac", "sacla:0.5", "polyc:0.5"), seeds=2, total_steps=400,
                 learning_starts=100, batch_size=32, actor_hidden=(16,), critic_hidden=(16,),
                 nlf_hidden=(8,), wm_hidden=(8,), eval_estimators=())

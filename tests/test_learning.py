@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from sacla_jax.config import preset
-from sacla_jax.run import train
+from sacla_jax.core.config import preset
+from sacla_jax.train import train
 
 
 @pytest.mark.slow

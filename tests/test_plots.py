@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sacla_jax import plots
-from sacla_jax.evaluate_cli import summarize
+from sacla_jax.eval.schema import summarize
 
 PNG = b"\x89PNG\r\n\x1a\n"
 RUNS = [

@@ -1,6 +1,6 @@
 """The progress line's rate leaves the first chunk's compilation out."""
 
-from sacla_jax.run import Progress
+from sacla_jax.progress import Progress
 
 
 class FakeClock:

@@ -1,0 +1,221 @@
+"""Where the time of one training step goes on a GPU: a profiler trace of a few scanned
+steps, summed per kernel (HLO op) from the trace the JAX profiler writes.
+
+  python -m experiments.profile --runs 20 --precision highest --steps 50
+
+Prints, per traced step: the wall time, the summed device-kernel time (their difference
+is launch latency and idle gaps when the step is latency-bound), the number of kernels,
+the time by kind (matmul, copy, other), the time by stage (the step's named scopes, see
+STAGES: acting, the env step with each Fetch physics stage, the buffer, each update) and
+the top kernels by total time, each with the
+shape and the JAX operation of its HLO instruction (a fusion kernel carries its
+instruction's name), read from the compiled program; `--hlo FILE` also writes that
+program's text. On the CPU the trace holds no per-kernel device events, and it says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import tempfile
+import time
+
+import jax
+
+import sacla_jax
+from sacla_jax.bench import bench_config
+from sacla_jax.core.trainer import make_train, run_keys
+
+MATMUL_MARKS = ("gemm", "cublas", "cutlass", "xmma", "triton_gemm", "dot")
+COPY_MARKS = ("memcpy", "memset", "copy")
+
+
+def kernel_kind(name: str) -> str:
+    lowered = name.lower()
+    if any(mark in lowered for mark in MATMUL_MARKS):
+        return "matmul"
+    if any(mark in lowered for mark in COPY_MARKS):
+        return "copy"
+    return "other"
+
+
+def device_kernels(events: list[dict]) -> list[tuple[str, float]]:
+    """(op name, microseconds) of every complete event on a GPU device's process. The op
+    name is the HLO op the kernel belongs to where the trace gives one, else the kernel."""
+    gpu_pids = {
+        e["pid"] for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+        and str((e.get("args") or {}).get("name", "")).startswith("/device:GPU")
+    }
+    out = []
+    for e in events:
+        if e.get("ph") != "X" or e.get("pid") not in gpu_pids:
+            continue
+        args = e.get("args") or {}
+        op = str(args.get("hlo_op") or "")
+        # Inside an XLA command buffer (CUDA graph) every kernel carries the buffer's name.
+        if not op or op.startswith("command_buffer"):
+            op = str(e.get("name", "?"))
+        out.append((op, float(e.get("dur", 0.0))))
+    return out
+
+
+# A result shape is one array type (layout braces dropped) or a tuple of them.
+HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = (\([^=]*?\)|\S+?)(?:\{[^}]*\})? [\w-]+\(")
+HLO_OP_NAME = re.compile(r'op_name="([^"]*)"')
+HLO_LAYOUT = re.compile(r"\{[^}]*\}")
+
+
+def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """Instruction name -> (result shape, JAX op_name metadata) of an HLO module's text.
+    Every name is also keyed with its dots as underscores, the way the GPU trace names a
+    fusion's kernel (instruction loop_select_fusion.4 runs as kernel loop_select_fusion_4)."""
+    out = {}
+    for line in hlo_text.splitlines():
+        match = HLO_INSTRUCTION.match(line)
+        if match:
+            op_name = HLO_OP_NAME.search(line)
+            entry = (HLO_LAYOUT.sub("", match.group(2)), op_name.group(1) if op_name else "")
+            out[match.group(1)] = entry
+            out.setdefault(match.group(1).replace(".", "_"), entry)
+    return out
+
+
+# The named scopes of the training step, in the order a step runs them: those of
+# trainer.make_run_step and learner.make_update, and the Fetch substep's physics stages
+# (envs/fetch_reach.make_step; the pendulum runs MJX's own step, with MJX's names).
+PHYSICS_STAGES = ("kinematics", "com_pos", "crb", "contacts", "constraints", "com_vel", "passive", "rne",
+                  "weld_jdot", "solve")
+STAGES = ("act", "env_step", *PHYSICS_STAGES, "buffer", "update", "actor_forward", "nlf_update", "wm_update",
+          "shaped_reward", "critic_update", "actor_update", "alpha_update", "target_update", "keep_healthy")
+
+_WRAPPER = re.compile(r"^(?:[\w.]+\()+|\)+$")
+
+
+def stage_of(op_name: str) -> str:
+    """The chain of STAGES names in a JAX op_name, e.g. "env_step/kinematics" for
+    ".../vmap(env_step)/while/body/kinematics/..."; transformation wrappers such as
+    vmap(...) or transpose(jvp(...)) are looked through. "unnamed" where none is."""
+    found = [part for part in (_WRAPPER.sub("", c) for c in op_name.split("/")) if part in STAGES]
+    return "/".join(dict.fromkeys(found)) or "unnamed"
+
+
+def stages_named(lowered) -> set[str]:
+    """The STAGES that a lowered (not yet compiled) program's op names carry."""
+    names = re.findall(r'loc\("([^"]+)"', lowered.as_text(debug_info=True))
+    return {stage for name in names for stage in stage_of(name).split("/")} - {"unnamed"}
+
+
+def stage_table(kernels: list[tuple[str, float]], steps: int, hlo: dict) -> list[tuple[str, float, float]]:
+    """(stage, us/step, kernels/step) by stage_of each kernel's HLO op, largest first. A
+    fusion kernel counts for the stage of the instruction it is named after; kernels the
+    program text does not name (copies, library calls) are "unknown"."""
+    total = collections.Counter()
+    count = collections.Counter()
+    for name, dur in kernels:
+        stage = stage_of(hlo[name][1]) if name in hlo else "unknown"
+        total[stage] += dur
+        count[stage] += 1
+    return [(stage, t / steps, count[stage] / steps) for stage, t in total.most_common()]
+
+
+def kernel_table(kernels: list[tuple[str, float]], steps: int, top: int, hlo: dict | None = None) -> dict:
+    """Per-step totals and the top ops of a trace of `steps` training steps; `hlo`
+    (hlo_instructions) names each op's shape and JAX operation where it knows the op."""
+    hlo = hlo or {}
+    total = collections.Counter()
+    count = collections.Counter()
+    by_kind = collections.Counter()
+    for name, dur in kernels:
+        total[name] += dur
+        count[name] += 1
+        by_kind[kernel_kind(name)] += dur
+    return {
+        "kernel_us_per_step": sum(total.values()) / steps,
+        "kernels_per_step": sum(count.values()) / steps,
+        "by_kind_us_per_step": {k: v / steps for k, v in by_kind.most_common()},
+        "top": [
+            {"op": name, "us_per_step": t / steps, "calls_per_step": count[name] / steps,
+             "shape": hlo.get(name, ("", ""))[0], "jax_op": hlo.get(name, ("", ""))[1]}
+            for name, t in total.most_common(top)
+        ],
+    }
+
+
+def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: str = "float32") -> tuple[float, str]:
+    """Compile a chunk of `steps` scanned training steps, run it twice untimed (past
+    learning_starts), then once under the profiler; returns the traced wall time and the
+    compiled program's HLO text."""
+    config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype)
+    trainer = make_train(config)
+    state = trainer.init(run_keys(config))
+    compiled = trainer.run_chunk.lower(state, steps).compile()
+    for _ in range(2):
+        state, _ = compiled(state)
+    jax.block_until_ready(state)
+    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        state, _ = compiled(state)
+        jax.block_until_ready(state)
+        wall = time.perf_counter() - t0
+    return wall, compiled.as_text()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="pendulum")
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=50, help="scanned steps in the traced chunk")
+    parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
+    parser.add_argument("--sac-dtype", default="float32", choices=("float32", "bfloat16"),
+                        help="compute dtype of the actor and critics (config sac_dtype)")
+    parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--json", default=None, help="also write the table to this file")
+    parser.add_argument("--hlo", default=None, help="also write the compiled program's HLO text to this file")
+    args = parser.parse_args(argv)
+    sacla_jax.configure(compile_cache=False)
+    jax.config.update("jax_default_matmul_precision", args.precision)
+    log_dir = tempfile.mkdtemp(prefix="sacla-profile-")
+    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype)
+    if args.hlo:
+        with open(args.hlo, "w") as f:
+            f.write(hlo_text)
+    traces = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not traces:
+        raise SystemExit(f"the profiler wrote no perfetto_trace.json.gz under {log_dir}")
+    with gzip.open(traces[0]) as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    kernels, hlo = device_kernels(events), hlo_instructions(hlo_text)
+    table = kernel_table(kernels, args.steps, args.top, hlo)
+    table["by_stage"] = stage_table(kernels, args.steps, hlo)
+    table.update(env=args.env, runs=args.runs, precision=args.precision, sac_dtype=args.sac_dtype,
+                 device=jax.devices()[0].device_kind, wall_us_per_step=wall / args.steps * 1e6)
+    print(f"# profile: {args.env}, {args.runs} runs, precision {args.precision}, SAC in {args.sac_dtype}, "
+          f"{table['device']}")
+    print(f"wall {table['wall_us_per_step']:,.0f} us/step, kernels {table['kernel_us_per_step']:,.0f} us/step "
+          f"in {table['kernels_per_step']:,.0f} kernels/step")
+    if not table["top"]:
+        print("no device kernel events in the trace (the CPU backend records none)")
+    print("by kind (us/step): " + ", ".join(f"{k} {v:,.0f}" for k, v in table["by_kind_us_per_step"].items()))
+    print("\n| stage | us/step | kernels/step |\n| --- | ---: | ---: |")
+    for stage, us, n in table["by_stage"]:
+        print(f"| {stage} | {us:,.1f} | {n:,.1f} |")
+    print("\n| op | us/step | calls/step | shape | JAX op |\n| --- | ---: | ---: | --- | --- |")
+    for row in table["top"]:
+        jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]
+        print(f"| {row['op'][:90]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
+              f"{row['shape'][:40]} | {jax_op} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(table, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,391 @@
+"""Typed, frozen training configuration with per-env presets and start-up validation.
+
+Static fields (network sizes, step counts) shape the compiled program. Per-run fields
+(method weights, learning rates, tau, gamma) live in `RunHyperparams`, a pytree whose
+leaves are vmapped with the seeds, so SAC, SACLA and POLYC at several betas and learning
+rates are one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+from envs import ENV_NAMES
+
+SAC_DTYPES = ("float32", "bfloat16")
+SWEEPABLE = ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "gamma", "tau")
+NLF_FORMS = ("abs", "quadratic")
+LIE_ESTIMATORS = ("sample", "mean")
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the field."""
+
+
+# --------------------------------------------------------------------------------------
+# Methods are data: (w_r, w_L, w_P) weights of the shaped reward (docs/method.md).
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    name: str  # "sac", "sacla" or "polyc"
+    beta: float
+
+    @property
+    def label(self) -> str:
+        return "sac" if self.name == "sac" else f"{self.name}:{self.beta:g}"
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        """(w_r, w_L, w_P) of r' = w_r r + w_L Loss_psi + w_P min(0, -LV)."""
+        if self.name == "sac":
+            return (1.0, 0.0, 0.0)
+        if self.name == "sacla":
+            return (1.0 - self.beta, self.beta, 0.0)
+        return (1.0 - self.beta, 0.0, self.beta)
+
+
+def parse_method(spec: str) -> Method:
+    """'sac', 'sacla:0.5', 'sacla' (beta 0.5), 'polyc:0.5' -> Method."""
+    text = spec.strip().lower()
+    name, _, beta_text = text.partition(":")
+    if name not in ("sac", "sacla", "polyc"):
+        raise ConfigError(
+            f"methods: unknown method {spec!r}; use sac, sacla:BETA or polyc:BETA, BETA in [0, 1]"
+        )
+    if name == "sac":
+        if beta_text:
+            raise ConfigError(f"methods: {spec!r}: sac takes no beta")
+        return Method("sac", 0.0)
+    try:
+        beta = float(beta_text) if beta_text else 0.5
+    except ValueError:
+        raise ConfigError(f"methods: {spec!r}: beta {beta_text!r} is not a number") from None
+    if not (0.0 <= beta <= 1.0) or math.isnan(beta):
+        raise ConfigError(f"methods: {spec!r}: beta must lie in [0, 1], got {beta}")
+    return Method(name, beta)
+
+
+def parse_methods(specs: str | list[str] | tuple[str, ...]) -> tuple[Method, ...]:
+    items = specs.split(",") if isinstance(specs, str) else list(specs)
+    items = [s for s in (i.strip() for i in items) if s]
+    if not items:
+        raise ConfigError("methods: give at least one method, e.g. sacla:0.5")
+    return tuple(parse_method(s) for s in items)
+
+
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: str = "pendulum"
+    methods: tuple[str, ...] = ("sacla:0.5",)
+    seeds: int = 1
+    seed_offset: int = 0
+    total_steps: int = 200_000
+    # SAC (docs/method.md, "Defaults")
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 100
+    init_alpha: float = 1.0
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    # NLF: the authors' 2x16 tanh with lr 4e-7 can barely move (Adam: at most ~lr a step,
+    # 0.08 a weight in 200k steps); 64x64 tanh at 3e-4 learns a usable V (docs/method.md), and
+    # is still cheap next to the critics.
+    nlf_hidden: tuple[int, ...] = (64, 64)
+    nlf_lr: float = 3e-4
+    nlf_form: str = "abs"  # "abs": |net(x)| + eps (paper); "quadratic": ||phi(x)-phi(g)||^2 + ...
+    nlf_eps: float = 1e-3
+    # WM: diagonal Gaussian over the state change x' - x, log-std softly bounded (PETS).
+    # The authors' 1x16 at lr 3e-5 needs about 200k steps for the pendulum one-step error
+    # this one has after 3k (python -m experiments.wm_defaults; docs/method.md).
+    wm_hidden: tuple[int, ...] = (64, 64)
+    wm_lr: float = 1e-3
+    wm_min_log_std: float = -10.0
+    wm_max_log_std: float = 0.5
+    # Lie derivative: "sample" draws lie_samples WM next states (the paper's estimator);
+    # "mean" uses the WM mean once (cheap variant).
+    lie_estimator: str = "sample"
+    lie_samples: int = 4
+    # Loop
+    log_every: int = 1_000
+    checkpoint_every: int = 10_000
+    eval_every: int = 10_000
+    # In-training ROA estimators (docs/method.md, "Evaluation"). Fetch's true estimator settles the arm
+    # for every grid point, too slow to repeat during training on a CPU.
+    eval_estimators: tuple[str, ...] = ("wm_sample", "wm_mean", "true")
+    matmul_precision: str = "highest"
+    # Compute dtype of the actor and twin critics (their matmuls and activations), the
+    # largest arrays of a step: "bfloat16" halves their memory traffic, 1.26x at 320
+    # pendulum runs on an H100 (1.05x at 20; docs/method.md). Their parameters, Adam moments and
+    # losses, the NLF, the WM and the Lie derivatives stay float32 (LV differences of V
+    # are rounding-level even there). Changes the numerics: pendulum ROA % about 10 points
+    # lower at 20k (9 seeds, docs/performance.md); slower on a CPU (0.91x).
+    sac_dtype: str = "float32"
+    # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
+    max_devices: int = 0
+    # Hyperparameter grid, one program: ((field, (v1, v2, ...)), ...) over SWEEPABLE fields.
+    # Runs = methods x every combination x seeds; a run's label carries its combination.
+    sweep: tuple = ()
+
+    # ---------------------------------------------------------------- derived
+    @property
+    def method_objs(self) -> tuple[Method, ...]:
+        return parse_methods(self.methods)
+
+    @property
+    def sweep_points(self) -> list[dict[str, float]]:
+        """Every combination of the sweep grid ([{}] without a sweep)."""
+        points = [{}]
+        for field, values in self.sweep:
+            points = [{**p, field: float(v)} for p in points for v in values]
+        return points
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.methods) * len(self.sweep_points) * self.seeds
+
+    @property
+    def buffer_capacity(self) -> int:
+        return min(self.buffer_size, self.total_steps)
+
+    def runs(self) -> list[dict[str, Any]]:
+        """One row per run, method-major: index, method label, beta, seed."""
+        rows = []
+        for method in self.method_objs:
+            for point in self.sweep_points:
+                suffix = "".join(f" {k}={v:g}" for k, v in point.items())
+                for s in range(self.seeds):
+                    rows.append(
+                        {
+                            "run": len(rows),
+                            "method": method.label + suffix,
+                            "beta": method.beta,
+                            "seed": self.seed_offset + s,
+                            **point,
+                        }
+                    )
+        return rows
+
+    # ---------------------------------------------------------------- validation
+    def validate(self) -> Config:
+        """Raise ConfigError naming the first bad field; return self when all is well."""
+        if self.env not in ENV_NAMES:
+            raise ConfigError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENV_NAMES)}")
+        parse_methods(self.methods)
+        self._check_counts()
+        self._check_numbers()
+        self._check_choices()
+        return self
+
+    def _check_counts(self) -> None:
+        _int_at_least("seeds", self.seeds, 1)
+        _int_at_least("seed_offset", self.seed_offset, 0)
+        _int_at_least("total_steps", self.total_steps, 1)
+        _int_at_least("batch_size", self.batch_size, 1)
+        _int_at_least("buffer_size", self.buffer_size, 1)
+        _int_at_least("learning_starts", self.learning_starts, 1)
+        _int_at_least("lie_samples", self.lie_samples, 1)
+        _int_at_least("max_devices", self.max_devices, 0)
+        for name in ("log_every", "checkpoint_every", "eval_every"):
+            _int_at_least(name, getattr(self, name), 1)
+        if self.total_steps <= self.learning_starts:
+            raise ConfigError(
+                f"total_steps: {self.total_steps} must exceed learning_starts "
+                f"({self.learning_starts}), or no gradient step is ever taken"
+            )
+        if self.batch_size > self.buffer_capacity:
+            raise ConfigError(
+                f"batch_size: {self.batch_size} exceeds the buffer capacity "
+                f"{self.buffer_capacity} (min of buffer_size and total_steps)"
+            )
+
+    def _check_numbers(self) -> None:
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "nlf_lr", "wm_lr", "init_alpha"):
+            _positive_float(name, getattr(self, name))
+        _in_range("gamma", self.gamma, 0.0, 1.0, include_high=False)
+        _in_range("tau", self.tau, 0.0, 1.0, include_low=False)
+        _positive_float("nlf_eps", self.nlf_eps, allow_zero=False)
+        for name in ("actor_hidden", "critic_hidden", "nlf_hidden", "wm_hidden"):
+            widths = getattr(self, name)
+            if not isinstance(widths, tuple) or not widths or not all(
+                isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths
+            ):
+                raise ConfigError(f"{name}: need a non-empty tuple of positive ints, got {widths!r}")
+        for name in ("log_std_min", "log_std_max", "wm_min_log_std", "wm_max_log_std"):
+            _finite_float(name, getattr(self, name))
+        if not self.log_std_min < self.log_std_max:
+            raise ConfigError(
+                f"log_std_min: {self.log_std_min} must be below log_std_max {self.log_std_max}"
+            )
+        if not self.wm_min_log_std < self.wm_max_log_std:
+            raise ConfigError(
+                f"wm_min_log_std: {self.wm_min_log_std} must be below wm_max_log_std "
+                f"{self.wm_max_log_std}"
+            )
+
+    def _check_choices(self) -> None:
+        if self.nlf_form not in NLF_FORMS:
+            raise ConfigError(f"nlf_form: {self.nlf_form!r}; allowed: {', '.join(NLF_FORMS)}")
+        if self.lie_estimator not in LIE_ESTIMATORS:
+            raise ConfigError(
+                f"lie_estimator: {self.lie_estimator!r}; allowed: {', '.join(LIE_ESTIMATORS)}"
+            )
+        unknown = [e for e in self.eval_estimators if e not in ("wm_sample", "wm_mean", "true")]
+        if unknown or not isinstance(self.eval_estimators, tuple):
+            raise ConfigError(
+                f"eval_estimators: {self.eval_estimators!r}; allowed: a tuple of wm_sample, wm_mean, true"
+            )
+        _check_sweep(self.sweep)
+        if self.matmul_precision not in ("default", "high", "highest"):
+            raise ConfigError(
+                f"matmul_precision: {self.matmul_precision!r}; allowed: default, high, highest"
+            )
+        if self.sac_dtype not in SAC_DTYPES:
+            raise ConfigError(f"sac_dtype: {self.sac_dtype!r}; allowed: {', '.join(SAC_DTYPES)}")
+
+    # ---------------------------------------------------------------- (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown config field; known: {', '.join(fields)}")
+        values = {}
+        for name, value in data.items():
+            default = fields[name].default
+            if name == "sweep":  # JSON lists back to nested tuples
+                value = tuple((f, tuple(v)) for f, v in value) if isinstance(value, list | tuple) else value
+            values[name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+        return cls(**values).validate()
+
+    def replace(self, **changes) -> Config:
+        return dataclasses.replace(self, **changes).validate()
+
+
+def _check_sweep(sweep) -> None:
+    if not isinstance(sweep, tuple):
+        raise ConfigError(f"sweep: need ((field, (values...)), ...), got {sweep!r}")
+    seen = set()
+    for item in sweep:
+        if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[1], tuple | list)):
+            raise ConfigError(f"sweep: need (field, (values...)) pairs, got {item!r}")
+        field, values = item
+        if field not in SWEEPABLE:
+            raise ConfigError(f"sweep: {field!r} cannot be swept; sweepable: {', '.join(SWEEPABLE)}")
+        if field in seen:
+            raise ConfigError(f"sweep: {field!r} given twice; list all its values once, e.g. {field}=V1,V2")
+        if not values:
+            raise ConfigError(f"sweep: {field!r} has no values, e.g. {field}=V1,V2")
+        seen.add(field)
+        repeated = sorted({v for v in values if list(values).count(v) > 1})
+        if repeated:  # the same runs twice, under the same label
+            raise ConfigError(f"sweep: {field} lists {', '.join(str(v) for v in repeated)} more than once")
+        for v in values:
+            if field in ("gamma",):
+                _in_range(f"sweep {field}", v, 0.0, 1.0, include_high=False)
+            elif field == "tau":
+                _in_range(f"sweep {field}", v, 0.0, 1.0, include_low=False)
+            else:
+                _positive_float(f"sweep {field}", v)
+
+
+def _int_at_least(name: str, value: Any, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ConfigError(f"{name}: must be an integer, got {value!r}")
+    if value < low:
+        raise ConfigError(f"{name}: must be >= {low}, got {value}")
+
+
+def _positive_float(name: str, value: Any, allow_zero: bool = False) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or math.isnan(value):
+        raise ConfigError(f"{name}: must be a number, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero) or math.isinf(value):
+        raise ConfigError(f"{name}: must be a positive finite number, got {value}")
+
+
+def _finite_float(name: str, value: Any) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        raise ConfigError(f"{name}: must be a finite number, got {value!r}")
+
+
+def _in_range(name, value, low, high, include_low=True, include_high=True) -> None:
+    if not isinstance(value, int | float) or isinstance(value, bool) or math.isnan(value):
+        raise ConfigError(f"{name}: must be a number, got {value!r}")
+    ok_low = value >= low if include_low else value > low
+    ok_high = value <= high if include_high else value < high
+    if not (ok_low and ok_high):
+        lo, hi = ("[" if include_low else "("), ("]" if include_high else ")")
+        raise ConfigError(f"{name}: must lie in {lo}{low}, {high}{hi}, got {value}")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "pendulum": {"env": "pendulum", "total_steps": 200_000},
+    "fetch_reach": {
+        "env": "fetch_reach",
+        "total_steps": 320_000,
+        # In training, no true estimator by default: one Fetch step per run per point (2 x
+        # 4,913 points) is about 2 minutes per evaluation on a 2-core CPU. On a GPU, add it
+        # with --set 'eval_estimators=["wm_sample","wm_mean","true"]'.
+        "eval_estimators": ("wm_sample", "wm_mean"),
+    },
+}
+
+
+def preset(env: str, **overrides) -> Config:
+    """The paper-era defaults for `env`, with overrides, validated."""
+    if env not in PRESETS:
+        raise ConfigError(f"env: unknown environment {env!r}; valid: {', '.join(ENV_NAMES)}")
+    return Config.from_dict({**PRESETS[env], **overrides})
+
+
+# --------------------------------------------------------------------------------------
+# Per-run hyperparameters: pytree leaves, vmapped together with the seeds.
+
+
+class RunHyperparams(NamedTuple):
+    w_r: jnp.ndarray
+    w_L: jnp.ndarray
+    w_P: jnp.ndarray
+    gamma: jnp.ndarray
+    tau: jnp.ndarray
+    actor_lr: jnp.ndarray
+    critic_lr: jnp.ndarray
+    alpha_lr: jnp.ndarray
+    nlf_lr: jnp.ndarray
+    wm_lr: jnp.ndarray
+
+
+def run_hyperparams(config: Config) -> RunHyperparams:
+    """Stacked per-run hyperparameters, method-major (matches Config.runs())."""
+    rows = config.runs()
+    methods = {m.label: m for m in config.method_objs}
+    weights = [methods[r["method"].split(" ")[0]].weights for r in rows]
+    w = jnp.asarray(weights, jnp.float32)
+    per_run = lambda field: jnp.asarray([r.get(field, getattr(config, field)) for r in rows], jnp.float32)
+    return RunHyperparams(
+        w_r=w[:, 0],
+        w_L=w[:, 1],
+        w_P=w[:, 2],
+        **{field: per_run(field) for field in SWEEPABLE},
+    )

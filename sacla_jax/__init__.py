@@ -5,12 +5,7 @@
   model = sacla_jax.load("runs/x/export", run=0)
 """
 
-from importlib import metadata
-
-try:
-    __version__ = metadata.version("sacla-jax")
-except metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
+from sacla_jax.version import __version__
 
 
 def __getattr__(name):

@@ -118,7 +118,7 @@ def phase_plot(points, lies: dict, titles: dict, path: Path, estimator: str = "w
 
     points (n, 4) = [x, theta, x_dot, theta_dot]; lies {method: (n,)}. One colour scale
     for all panels (|LV| clipped at its 95th percentile), so panels compare; a LV that is
-    not finite is drawn red, as eq. 7 counts it (not decreasing).
+    not finite is drawn red, as eq. 10 counts it (not decreasing).
     """
     points = np.asarray(points)
     all_abs = np.concatenate([np.abs(np.asarray(v)[np.isfinite(v)]) for v in lies.values()] + [[0.0]])

@@ -1,6 +1,7 @@
 """Bad input fails early with a message naming the field, value or file; nothing is lost."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -54,6 +55,12 @@ BAD_CLI = [
     (["export", "/nonexistent/run"], "no config.json"),
     (["merge", "out", "/nonexistent/a", "/nonexistent/b"], "RUN: /nonexistent/a does not exist"),
     (["merge", "out", "/nonexistent/a"], "at least two run directories"),
+    (["train", "--config", "/nonexistent/grid.json"], "--config: cannot read /nonexistent/grid.json"),
+    (["train", "--progress-interval", "0"], "--progress-interval: must be a positive number"),
+    (["train", "--resume", "runs/x", "--config", "a.json"], "--config: cannot be given with --resume"),
+    (["config", "--env", "cartpole"], "--env: unknown environment 'cartpole'"),
+    (["evaluate"], "RUN: none given and no run directory under runs/"),
+    (["plot"], "RUN: none given and no run directory under runs/"),
 ]
 
 
@@ -180,3 +187,121 @@ def test_evaluate_refuses_a_run_directory_another_evaluation_holds(tmp_path, cap
     assert main(["evaluate", str(run)]) == 2
     err = capsys.readouterr().err
     assert "in use" not in err and "checkpoint" in err
+
+
+# --------------------------------------------------------------------------------------
+# Configuration a user can discover and load; exit statuses
+
+
+def test_a_config_file_sets_fields_and_the_flags_beside_it_win(tmp_path):
+    from sacla_jax.cli.parsers import build_parser
+    from sacla_jax.cli.train_cmd import config_from_args
+
+    grid = tmp_path / "grid.json"
+    grid.write_text(json.dumps({"about": "a note", "env": "fetch_reach", "methods": ["sac", "polyc:0.5"],
+                                "seeds": 3, "total_steps": 5000, "nlf_lr": 1e-4}))
+    parse = build_parser("test").parse_args
+    config = config_from_args(parse(["train", "--config", str(grid)]))
+    assert (config.env, config.methods, config.seeds, config.total_steps, config.nlf_lr) == (
+        "fetch_reach", ("sac", "polyc:0.5"), 3, 5000, 1e-4)
+    assert config.eval_estimators == preset("fetch_reach").eval_estimators  # the env's preset below the file
+    config = config_from_args(parse(["train", "--config", str(grid), "--seeds", "2", "--set", "nlf_lr=3e-3"]))
+    assert (config.seeds, config.nlf_lr, config.methods) == (2, 3e-3, ("sac", "polyc:0.5"))
+    toml = tmp_path / "grid.toml"
+    toml.write_text('env = "pendulum"\nmethods = ["sacla:1"]\nactor_hidden = [32, 32]\n')
+    config = config_from_args(parse(["train", "--config", str(toml)]))
+    assert (config.env, config.methods, config.actor_hidden) == ("pendulum", ("sacla:1",), (32, 32))
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"seeds": 2,}')
+    with pytest.raises(ConfigError, match="bad.json is not valid JSON"):
+        config_from_args(parse(["train", "--config", str(bad)]))
+    bad.write_text('{"sedes": 2}')
+    with pytest.raises(ConfigError, match="sedes: unknown config field"):
+        config_from_args(parse(["train", "--config", str(bad)]))
+
+
+def test_the_papers_grid_configs_load():
+    from sacla_jax.cli.parsers import build_parser
+    from sacla_jax.cli.train_cmd import config_from_args
+
+    root = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+    for path in sorted(root.glob("*.json")):
+        config = config_from_args(build_parser("test").parse_args(["train", "--config", str(path)]))
+        assert config.num_runs >= 4, path
+
+
+def test_every_config_field_is_listed_with_type_value_and_meaning(capsys):
+    import dataclasses
+
+    assert main(["config", "--env", "fetch_reach"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    listed = {line.split()[0]: line for line in out[1:]}
+    assert set(listed) == {f.name for f in dataclasses.fields(Config)}
+    assert all(len(line.split()) >= 4 for line in listed.values()), "a field without type, value or meaning"
+    assert "320000" in listed["total_steps"] and '["wm_sample", "wm_mean"]' in listed["eval_estimators"]
+    assert main(["config", "--json"]) == 0
+    assert Config.from_dict(json.loads(capsys.readouterr().out)) == Config()
+
+
+def test_train_help_lists_every_field(capsys):
+    import dataclasses
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    missing = [f.name for f in dataclasses.fields(Config) if f"\n  {f.name} " not in out]
+    assert not missing, missing
+
+
+def test_version(capsys):
+    import sacla_jax
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"sacla-jax {sacla_jax.__version__}"
+
+
+def test_an_unexpected_error_is_one_line_and_exit_1_with_the_traceback_under_debug(capsys, monkeypatch):
+    import sacla_jax.cli as cli
+
+    def broken(args):
+        raise RuntimeError("the disk caught fire")
+
+    monkeypatch.setattr(cli, "_commands", lambda: {"config": broken})
+    assert main(["config"]) == 1
+    err = capsys.readouterr().err
+    assert err == "sacla-jax config: failed: RuntimeError: the disk caught fire (--debug for the traceback)\n"
+    assert main(["config", "--debug"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and err.endswith("RuntimeError: the disk caught fire\n")
+    monkeypatch.setenv("SACLA_JAX_DEBUG", "1")
+    assert main(["config"]) == 1
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_latest_run_is_the_one_whose_training_files_were_written_last(tmp_path):
+    import os
+    import time
+
+    from sacla_jax.rundir.layout import latest_run
+
+    assert latest_run(tmp_path) is None
+    for i, name in enumerate(["a", "deep/b", "c"]):
+        run = tmp_path / name
+        run.mkdir(parents=True)
+        for f in ("config.json", "runs.json"):
+            (run / f).write_text("{}")
+        os.utime(run / "config.json", (time.time() - 100 + i, time.time() - 100 + i))
+    assert latest_run(tmp_path) == tmp_path / "c"
+    (tmp_path / "deep/b/metrics.jsonl").write_text("")  # a resumed run writes its metrics: now the latest
+    assert latest_run(tmp_path) == tmp_path / "deep/b"
+    export = tmp_path / "deep/b/export"  # an export and a merge hold config.json but trained nothing
+    export.mkdir()
+    for f in ("config.json", "runs.json", "export.json"):
+        (export / f).write_text("{}")
+    merged = tmp_path / "m"
+    merged.mkdir()
+    for f in ("config.json", "runs.json", "merged_from.json"):
+        (merged / f).write_text("{}")
+    assert latest_run(tmp_path) == tmp_path / "deep/b"

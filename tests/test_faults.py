@@ -1,6 +1,6 @@
 """Faults with real processes (slow: `make test-slow`): SIGKILL at a random moment leaves
 the last checkpoint intact and --resume finishes with the same metrics as an uninterrupted
-run; SIGINT and SIGTERM checkpoint and exit cleanly; sharding over 4 host devices (6 runs, padded
+run; SIGINT and SIGTERM checkpoint and exit with status 130; sharding over 4 host devices (6 runs, padded
 to 8) changes nothing."""
 
 import json
@@ -83,7 +83,7 @@ def test_stop_signal_saves_a_checkpoint_and_exits_cleanly(tmp_path, signum):
         time.sleep(0.1)
     proc.send_signal(signum)
     output, _ = proc.communicate(timeout=300)
-    assert proc.returncode == 0, output
+    assert proc.returncode == 130, output  # interrupted, with its checkpoint written
     assert "interrupted at step" in output and "--resume" in output
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     from sacla_jax.rundir.checkpoint import latest_step
@@ -140,7 +140,7 @@ def test_checkpoint_from_two_devices_reloads_on_one(tmp_path):
     _wait_for_checkpoint(out, proc)
     proc.send_signal(signal.SIGINT)
     output, _ = proc.communicate(timeout=300)
-    assert proc.returncode == 0 and "on 2 cpu device(s)" in output, output
+    assert proc.returncode == 130 and "on 2 cpu device(s)" in output, output
     evaluate = subprocess.run(
         [sys.executable, "-m", "sacla_jax", "evaluate", str(out), "--points", "11", "--estimators", "wm_mean"],
         cwd=REPO, env=one, capture_output=True, text=True, timeout=600,

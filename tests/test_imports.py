@@ -14,6 +14,7 @@ ENV_NAMES = ("pendulum", "fetch_reach")
 LAYERS = [
     ("envs", 0),
     ("sacla_jax.settings", 0),
+    ("sacla_jax.version", 0),
     ("sacla_jax.core", 1),
     ("sacla_jax.eval", 2),
     ("sacla_jax.rundir", 3),
@@ -23,12 +24,14 @@ LAYERS = [
     ("sacla_jax.plots", 4),
     ("sacla_jax.bench", 4),
     ("sacla_jax.cli", 5),
+    ("sacla_jax.cli.parsers", 1),  # only the config: --help answers without the rest
     ("sacla_jax.__main__", 6),
     ("sacla_jax", 6),  # the package itself: its lazy attributes reach anything below
     ("experiments", 7),
 ]
-# modules that may import project modules inside a function: the package's lazy attributes
-LAZY_OK = {"sacla_jax"}
+# modules that may import project modules inside a function: the package's lazy attributes,
+# and the command line's dispatch (the commands load JAX: --help and --version do not)
+LAZY_OK = {"sacla_jax", "sacla_jax.cli"}
 
 
 def module_name(path: Path) -> str:

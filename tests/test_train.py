@@ -1,7 +1,9 @@
 """The vmapped trainer: batching does not change a run, resume is exact, export round-trips."""
 
 import json
+import re
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -96,7 +98,9 @@ def test_resume_after_interruption_is_exact(tiny_run, tmp_path):
     first, second = read_segments(copy)
     assert first == read_segments(tiny_run)[0]
     assert (second["from_step"], second["to_step"], second["finished"]) == (150, 300, True)
-    assert second["steps_per_s_after_first_chunk"] is None  # one chunk only: nothing after compile
+    # the rate counts from the end of the first call of the scan (its compilation behind it):
+    # one log interval of 150 steps is 75 calls, so the segment has a rate
+    assert second["steps_per_s_after_first_chunk"] > 0
     summary = json.loads((copy / "summary.json").read_text())
     assert summary["wall_s"] == pytest.approx(first["wall_s"] + second["wall_s"])
     assert summary["segments"] == [first, second]
@@ -117,30 +121,31 @@ def test_steps_without_a_record_are_named_when_training_ends(tiny_run, tmp_path)
 
 
 def test_a_killed_processs_time_is_kept_up_to_its_last_checkpoint(tiny_run, tmp_path, monkeypatch):
-    # A process killed after its step-150 checkpoint (here: save_state fails at 300, which no
-    # finally-block can record either) never writes its line: its open record, rewritten at
-    # every checkpoint, is appended as abandoned by the next --resume, and then removed.
-    import sacla_jax.train as run_module
+    # A process killed after its step-150 checkpoint (here: the save at 300 fails, which no
+    # finally-block can record either) never writes its line: its open record, rewritten
+    # once each checkpoint is written, is appended as abandoned by the next --resume, and
+    # then removed.
+    from sacla_jax.rundir.checkpoint import Checkpointer
     from sacla_jax.rundir.segments import OPEN
 
     copy = tmp_path / "copy"
     shutil.copytree(tiny_run, copy)
     for name in ("checkpoints", "summary.json", "segments.jsonl"):
         shutil.rmtree(copy / name) if name == "checkpoints" else (copy / name).unlink()
-    real_save = run_module.save_state
+    real_save = Checkpointer.save
 
-    def save_then_die(folder, step, *args, **kwargs):
+    def save_then_die(self, step, *args, **kwargs):
         if step == 300:
             raise OSError("killed")
-        return real_save(folder, step, *args, **kwargs)
+        return real_save(self, step, *args, **kwargs)
 
-    monkeypatch.setattr(run_module, "save_state", save_then_die)
+    monkeypatch.setattr(Checkpointer, "save", save_then_die)
     with pytest.raises(OSError, match="killed"):
         train(None, copy, resume=True, **quiet)
     assert not (copy / "segments.jsonl").exists()
     left = json.loads((copy / OPEN).read_text())
     assert (left["from_step"], left["to_step"], left["finished"]) == (0, 150, False) and left["wall_s"] > 0
-    monkeypatch.setattr(run_module, "save_state", real_save)
+    monkeypatch.setattr(Checkpointer, "save", real_save)
     logged = []
     train(None, copy, resume=True, progress=False, log=logged.append)
     assert any("ended without closing its record" in line and "checkpoint, 150" in line for line in logged)
@@ -587,3 +592,44 @@ def test_the_run_lock_admits_one_of_many_processes_at_once(tmp_path, left):
     assert sorted(o.split()[0] for o in outs) == ["got"] + ["refused"] * 5, outs
     assert all("in use by process" in o for o in outs if o.startswith("refused"))
     assert not lock_path(tmp_path / "run").exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_command_line_exits_0_when_done_and_130_when_interrupted(tmp_path):
+    """A finished run: status 0, the method table and the next commands; SIGINT during a
+    longer one: status 130 with its checkpoint at the last row. In a log file the progress is
+    plain lines (no carriage return) that move within a log interval."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    repo = Path(__file__).resolve().parents[1]
+    args = ["--env", "pendulum", "--set", "learning_starts=100", "--set", "batch_size=32",
+            "--set", "actor_hidden=[16]", "--set", "critic_hidden=[16]", "--set", "nlf_hidden=[8]",
+            "--set", "wm_hidden=[8]", "--set", "log_every=1000", "--set", "eval_estimators=[]",
+            "--set", "buffer_size=300", "--progress-interval", "0.001"]
+
+    def cli(out, steps):
+        return subprocess.Popen([sys.executable, "-m", "sacla_jax", "train", *args, "--steps", str(steps),
+                                 "--out", str(out)], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+
+    done = cli(tmp_path / "done", 2000)
+    out, err = done.communicate(timeout=600)
+    assert done.returncode == 0, out + err
+    assert "sacla:0.5" in out and "return" in out and f"next: sacla-jax evaluate {tmp_path / 'done'}" in out
+    assert "\r" not in err
+    steps = {int(m) for m in re.findall(r"\[training\] step (\d+)/2000", err)}
+    assert len({s for s in steps if 0 < s < 1000}) >= 3, err  # within the first log interval, not at its end
+
+    run = tmp_path / "stopped"
+    proc = cli(run, 100_000)
+    deadline = time.time() + 300
+    while not ((run / "metrics.jsonl").is_file() and (run / "metrics.jsonl").read_text()):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, out + err
+    last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"]
+    assert latest_step(run / "checkpoints") == last < 100_000 and not (run / "summary.json").exists()

@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import tomllib
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -82,65 +84,70 @@ def parse_methods(specs: str | list[str] | tuple[str, ...]) -> tuple[Method, ...
 # --------------------------------------------------------------------------------------
 
 
+def _field(default, help: str):
+    """A Config field with its one-line meaning (`sacla-jax config` lists them)."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
-    env: str = "pendulum"
-    methods: tuple[str, ...] = ("sacla:0.5",)
-    seeds: int = 1
-    seed_offset: int = 0
-    total_steps: int = 200_000
+    env: str = _field("pendulum", "environment: pendulum or fetch_reach")
+    methods: tuple[str, ...] = _field(("sacla:0.5",), "methods trained side by side: sac, sacla:BETA, polyc:BETA")
+    seeds: int = _field(1, "seeds per method (and sweep point)")
+    seed_offset: int = _field(0, "first seed; a run's key depends only on its seed")
+    total_steps: int = _field(200_000, "env steps per run")
     # SAC (docs/method.md, "Defaults")
-    actor_hidden: tuple[int, ...] = (256, 256)
-    critic_hidden: tuple[int, ...] = (256, 256)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    alpha_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 256
-    buffer_size: int = 1_000_000
-    learning_starts: int = 100
-    init_alpha: float = 1.0
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
+    actor_hidden: tuple[int, ...] = _field((256, 256), "actor MLP widths (ReLU)")
+    critic_hidden: tuple[int, ...] = _field((256, 256), "each twin critic's MLP widths (ReLU)")
+    actor_lr: float = _field(3e-4, "actor learning rate (Adam); sweepable")
+    critic_lr: float = _field(3e-4, "critics' learning rate (Adam); sweepable")
+    alpha_lr: float = _field(3e-4, "temperature learning rate (Adam); sweepable")
+    gamma: float = _field(0.99, "discount; sweepable")
+    tau: float = _field(0.005, "Polyak rate of the target critics; sweepable")
+    batch_size: int = _field(256, "replay batch per gradient step")
+    buffer_size: int = _field(1_000_000, "replay capacity per run (capped at total_steps)")
+    learning_starts: int = _field(100, "random-action steps before the first gradient step")
+    init_alpha: float = _field(1.0, "initial SAC temperature (target entropy -|A|)")
+    log_std_min: float = _field(-20.0, "policy log-std clip, low")
+    log_std_max: float = _field(2.0, "policy log-std clip, high")
     # NLF: the authors' 2x16 tanh with lr 4e-7 can barely move (Adam: at most ~lr a step,
     # 0.08 a weight in 200k steps); 64x64 tanh at 3e-4 learns a usable V (docs/method.md), and
     # is still cheap next to the critics.
-    nlf_hidden: tuple[int, ...] = (64, 64)
-    nlf_lr: float = 3e-4
-    nlf_form: str = "abs"  # "abs": |net(x)| + eps (paper); "quadratic": ||phi(x)-phi(g)||^2 + ...
-    nlf_eps: float = 1e-3
+    nlf_hidden: tuple[int, ...] = _field((64, 64), "NLF MLP widths (tanh)")
+    nlf_lr: float = _field(3e-4, "NLF learning rate (Adam); sweepable")
+    nlf_form: str = _field("abs", "abs: |net(x)| + eps (the paper's); quadratic: ||phi(x)-phi(g)||^2 + eps||x-g||^2")
+    nlf_eps: float = _field(1e-3, "eps of the NLF form")
     # WM: diagonal Gaussian over the state change x' - x, log-std softly bounded (PETS).
     # The authors' 1x16 at lr 3e-5 needs about 200k steps for the pendulum one-step error
     # this one has after 3k (python -m experiments.wm_defaults; docs/method.md).
-    wm_hidden: tuple[int, ...] = (64, 64)
-    wm_lr: float = 1e-3
-    wm_min_log_std: float = -10.0
-    wm_max_log_std: float = 0.5
+    wm_hidden: tuple[int, ...] = _field((64, 64), "world-model MLP widths (ReLU)")
+    wm_lr: float = _field(1e-3, "world-model learning rate (Adam); sweepable")
+    wm_min_log_std: float = _field(-10.0, "world-model log-std soft bound, low")
+    wm_max_log_std: float = _field(0.5, "world-model log-std soft bound, high")
     # Lie derivative: "sample" draws lie_samples WM next states (the paper's estimator);
     # "mean" uses the WM mean once (cheap variant).
-    lie_estimator: str = "sample"
-    lie_samples: int = 4
+    lie_estimator: str = _field("sample", "Lie derivative from WM draws (sample, the paper's) or the WM mean (mean)")
+    lie_samples: int = _field(4, "WM draws K per Lie derivative")
     # Loop
-    log_every: int = 1_000
-    checkpoint_every: int = 10_000
-    eval_every: int = 10_000
+    log_every: int = _field(1_000, "steps per metrics.jsonl row")
+    checkpoint_every: int = _field(10_000, "steps between checkpoints")
+    eval_every: int = _field(10_000, "steps between in-training ROA evaluations")
     # In-training ROA estimators (docs/method.md, "Evaluation"). Fetch's true estimator settles the arm
     # for every grid point, too slow to repeat during training on a CPU.
-    eval_estimators: tuple[str, ...] = ("wm_sample", "wm_mean", "true")
-    matmul_precision: str = "highest"
+    eval_estimators: tuple[str, ...] = _field(("wm_sample", "wm_mean", "true"),
+                                              "in-training ROA estimators: wm_sample, wm_mean, true ([] for none)")
+    matmul_precision: str = _field("highest", "highest: float32 matmuls; default: TF32 on recent NVIDIA GPUs")
     # Compute dtype of the actor and twin critics (their matmuls and activations), the
     # largest arrays of a step: "bfloat16" halves their memory traffic, 1.26x at 320
-    # pendulum runs on an H100 (1.05x at 20; docs/method.md). Their parameters, Adam moments and
+    # pendulum runs on an H100 (1.05x at 20; docs/performance.md). Their parameters, Adam moments and
     # losses, the NLF, the WM and the Lie derivatives stay float32 (LV differences of V
     # are rounding-level even there). Changes the numerics: pendulum ROA % about 10 points
     # lower at 20k (9 seeds, docs/performance.md); slower on a CPU (0.91x).
-    sac_dtype: str = "float32"
-    # Devices the runs axis is sharded over (0 = all local devices; never more than runs).
-    max_devices: int = 0
+    sac_dtype: str = _field("float32", "compute dtype of the actor and critics: float32 or bfloat16")
+    max_devices: int = _field(0, "devices the runs are sharded over (0: all local devices)")
     # Hyperparameter grid, one program: ((field, (v1, v2, ...)), ...) over SWEEPABLE fields.
     # Runs = methods x every combination x seeds; a run's label carries its combination.
-    sweep: tuple = ()
+    sweep: tuple = _field((), "hyperparameter grid in one program, e.g. --sweep nlf_lr=1e-4,1e-3")
 
     # ---------------------------------------------------------------- derived
     @property
@@ -281,6 +288,38 @@ class Config:
 
     def replace(self, **changes) -> Config:
         return dataclasses.replace(self, **changes).validate()
+
+
+def field_table(config: Config | None = None) -> list[tuple[str, str, str, str]]:
+    """(name, type, value, meaning) of every Config field: `config`'s values, or the
+    defaults (what `sacla-jax config` prints)."""
+    config = config or Config()
+    rows = []
+    for f in dataclasses.fields(Config):
+        value = getattr(config, f.name)
+        shown = json.dumps(list(value) if isinstance(value, tuple) else value)
+        rows.append((f.name, str(f.type).replace("typing.", ""), shown, f.metadata.get("help", "")))
+    return rows
+
+
+def read_config_file(path) -> dict[str, Any]:
+    """A config file's fields: JSON (.json) or TOML (.toml), a table of Config fields. A
+    top-level "about" string (a note to the reader) is dropped; the values are checked by
+    Config.from_dict with the rest."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"--config: cannot read {path}: {err}") from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
+        kind = "TOML" if path.suffix == ".toml" else "JSON"
+        raise ConfigError(f"--config: {path} is not valid {kind}: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config: {path} must hold a table of config fields, got {type(data).__name__}")
+    data.pop("about", None)
+    return data
 
 
 def _check_sweep(sweep) -> None:

@@ -1,4 +1,4 @@
-"""Lie derivative, Lyapunov risk and the shaped reward (paper eq. 1-3, 6).
+"""Lie derivative, Lyapunov risk and the shaped reward (paper eq. 1-3, 8-9).
 
 All functions are pure and batched over a leading sample axis. `v_fn(x, g) -> V` is the
 NLF with its parameters bound; gradients flow through V(x') as well as V(x) (eq. 3).

@@ -1,4 +1,4 @@
-"""World-model loss: Gaussian negative log-likelihood (paper eq. 4-5)."""
+"""World-model loss: Gaussian negative log-likelihood (paper eq. 4-6)."""
 
 import math
 
@@ -14,6 +14,6 @@ def gaussian_log_prob(mean, log_std, x):
 
 
 def gaussian_nll(mean, log_std, target):
-    """Mean over the batch of -log f(x' | x, u). The paper's eq. 5 is twice this, less a
+    """Mean over the batch of -log f(x' | x, u). The paper's eq. 6 is twice this, less a
     constant: (mu - x')^T Sigma^-1 (mu - x') + log det Sigma."""
     return -jnp.mean(gaussian_log_prob(mean, log_std, target))

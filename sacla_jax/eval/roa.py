@@ -1,6 +1,6 @@
 """Region of attraction (docs/method.md, "Evaluation"): pure, jittable, vmappable over runs.
 
-ROA % (paper eq. 7) = share of test points whose Lie derivative is negative, with the
+ROA % (paper eq. 10) = share of test points whose Lie derivative is negative, with the
 policy's deterministic action tanh(mean). Three estimators side by side:
 
   wm_sample  LV(x) = mean_k V(x~'_k, g) - V(x, g), x~'_k ~ f_xi(x, u), K draws (the paper's)
@@ -73,7 +73,7 @@ def sublevel_share(v, lie, excluded=None):
 
 
 def roa_share(lie):
-    """Paper eq. 7 in %: share of points with LV < 0 (NaN counts as not negative)."""
+    """Paper eq. 10 in %: share of points with LV < 0 (NaN counts as not negative)."""
     return 100.0 * jnp.mean((lie < 0).astype(jnp.float32))
 
 
@@ -91,8 +91,8 @@ def flatness(v, lies: dict) -> dict:
 
     v_spread = (max V - min V) / median V over the finite points: a V that barely varies
     (the paper's risk is minimised by a constant V = eps) makes every LV a rounding-level
-    number, and eq. 7 then counts signs of noise. undecided_<e> = % of points whose LV by
-    estimator e is exactly 0 or not finite: eq. 7 counts them as not decreasing.
+    number, and eq. 10 then counts signs of noise. undecided_<e> = % of points whose LV by
+    estimator e is exactly 0 or not finite: eq. 10 counts them as not decreasing.
     tiny_lv_<e> = % of the points with a finite LV whose |LV| is below TINY_LV x median V:
     signs that a recompiled program may flip (see TINY_LV), so a ROA % made mostly of them
     measures rounding, not stability.

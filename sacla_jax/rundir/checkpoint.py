@@ -14,6 +14,7 @@ when complete, so a killed process never leaves a half-written checkpoint behind
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 
 import jax
@@ -47,16 +48,71 @@ def _is_runs_leaf(key: str, num_runs: int | None) -> bool:
     return num_runs is not None and key.startswith(RUNS_PREFIX)
 
 
-def save_state(directory: Path, step: int, state, max_to_keep: int | None = 3, num_runs: int | None = None) -> None:
-    """Save `state` as checkpoint `step` under `directory` (blocking until complete).
-    With `num_runs`, the runs axis is stored without the mesh's padding."""
-    stored = {
-        k: (v[:num_runs] if _is_runs_leaf(k, num_runs) and v.shape[0] != num_runs else v)
+def _stored(state, num_runs: int | None) -> dict[str, np.ndarray]:
+    """The entries a checkpoint holds: host copies of every non-empty leaf (own memory: the
+    next chunk donates, and so reuses, the state's buffers while a write may still run),
+    the runs axis without the mesh's padding when `num_runs` is given."""
+    return {
+        k: np.array(v[:num_runs] if _is_runs_leaf(k, num_runs) and v.shape[0] != num_runs else v, copy=True)
         for k, v in _flat(state).items() if np.size(v) > 0
     }
-    with _manager(Path(directory), max_to_keep) as mngr:
-        mngr.save(step, args=ocp.args.StandardSave(stored), force=True)
-        mngr.wait_until_finished()
+
+
+def save_state(directory: Path, step: int, state, max_to_keep: int | None = 3, num_runs: int | None = None) -> None:
+    """Save `state` as checkpoint `step` under `directory`, blocking until it is written."""
+    with Checkpointer(directory, num_runs, max_to_keep) as ckpt:
+        ckpt.save(step, state)
+
+
+class Checkpointer:
+    """One orbax CheckpointManager for a run's checkpoints/, kept open for the whole run.
+
+    save() copies the state to host memory and returns; orbax writes the files in the
+    background (into a temporary folder renamed when complete, so a kill mid-write leaves
+    the earlier checkpoints as they were) while training goes on. `on_written` runs as soon
+    as that save's files are complete, on a thread of its own. At most one save is in
+    flight: the next save() waits for it. close() (or leaving the `with`) waits for the
+    last one, and raises what a background write raised."""
+
+    def __init__(self, directory: Path, num_runs: int | None = None, max_to_keep: int | None = 3):
+        self.num_runs = num_runs
+        self._mngr = _manager(Path(directory), max_to_keep)
+        self._finisher: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def save(self, step: int, state, on_written=None) -> None:
+        self.wait()
+        self._mngr.save(step, args=ocp.args.StandardSave(_stored(state, self.num_runs)), force=True)
+        self._finisher = threading.Thread(target=self._finish, args=(on_written,), daemon=True)
+        self._finisher.start()
+
+    def _finish(self, on_written) -> None:
+        try:
+            self._mngr.wait_until_finished()
+            if on_written is not None:
+                on_written()
+        except BaseException as err:  # noqa: BLE001  (re-raised by wait() in the training thread)
+            self._error = err
+
+    def wait(self) -> None:
+        if self._finisher is not None:
+            self._finisher.join()
+            self._finisher = None
+        error, self._error = self._error, None
+        if error is not None:
+            raise CheckpointError(f"writing a checkpoint failed: {error}") from error
+
+    def close(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self._mngr.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def latest_step(directory: Path) -> int | None:

@@ -99,3 +99,23 @@ def truncate_metrics(path: Path, step: int, log=print) -> None:
         if row_step <= step:
             kept.append(line)
     write_text_atomic(path, "".join(line + "\n" for line in kept))  # a kill here keeps the old file
+
+
+TRAINING_FILES = ("config.json", "metrics.jsonl", "segments.jsonl", "summary.json")
+
+
+def latest_run(root: Path, depth: int = 3) -> Path | None:
+    """The run directory under `root` (up to `depth` folders down) whose training files were
+    written last, or None: what `evaluate`, `plot` and `export` take when RUN is left out.
+    Exports and `merge` outputs hold config.json too but were not trained there: skipped."""
+    root = Path(root)
+    best, best_time = None, -1.0
+    configs = [p for d in range(1, depth + 1) for p in sorted(root.glob("/".join(["*"] * d) + "/config.json"))]
+    for config in configs:
+        run = config.parent
+        if (run / "export.json").exists() or (run / MERGED_FROM).exists() or not (run / "runs.json").exists():
+            continue
+        written = max(p.stat().st_mtime for p in (run / name for name in TRAINING_FILES) if p.exists())
+        if written > best_time:
+            best, best_time = run, written
+    return best

@@ -33,44 +33,73 @@ class ConfigError(ValueError):
 # Methods are data: (w_r, w_L, w_P) weights of the shaped reward (docs/method.md).
 
 
+CERT_FLAGS = ("no-margin", "no-domain", "no-cex", "true-lie")  # ablations of the cert method
+
+
 @dataclasses.dataclass(frozen=True)
 class Method:
-    name: str  # "sac", "sacla" or "polyc"
+    name: str  # "sac", "sacla", "polyc" or "cert"
     beta: float
+    flags: tuple[str, ...] = ()  # cert only: the ingredients left out (or the true-step Lie derivative)
 
     @property
     def label(self) -> str:
-        return "sac" if self.name == "sac" else f"{self.name}:{self.beta:g}"
+        if self.name == "sac":
+            return "sac"
+        label = f"{self.name}:{self.beta:g}"
+        return label + (":" + "+".join(self.flags) if self.flags else "")
 
     @property
     def weights(self) -> tuple[float, float, float]:
-        """(w_r, w_L, w_P) of r' = w_r r + w_L Loss_psi + w_P min(0, -LV)."""
+        """(w_r, w_L, w_P) of r' = w_r r + w_L Loss_psi + w_P min(0, -LV); cert trains its
+        policy as SACLA(beta) does."""
         if self.name == "sac":
             return (1.0, 0.0, 0.0)
-        if self.name == "sacla":
+        if self.name in ("sacla", "cert"):
             return (1.0 - self.beta, self.beta, 0.0)
         return (1.0 - self.beta, 0.0, self.beta)
 
+    def certificate_weights(self, kappa: float) -> tuple[float, float, float, float]:
+        """(kappa, w_domain, w_cex, w_true_lie) of the NLF's certificate terms
+        (core/certificate_loss.py): all 0 but for cert, whose flags switch each one."""
+        if self.name != "cert":
+            return (0.0, 0.0, 0.0, 0.0)
+        off = set(self.flags)
+        return (0.0 if "no-margin" in off else kappa, 0.0 if "no-domain" in off else 1.0,
+                0.0 if "no-cex" in off else 1.0, 1.0 if "true-lie" in off else 0.0)
+
+
+def _parse_flags(spec: str, text: str) -> tuple[str, ...]:
+    flags = tuple(f.strip() for f in text.split("+") if f.strip())
+    unknown = [f for f in flags if f not in CERT_FLAGS]
+    if unknown or not flags:
+        raise ConfigError(f"methods: {spec!r}: unknown cert option {(unknown or [text])[0]!r}; "
+                          f"options: {', '.join(CERT_FLAGS)}, joined with +")
+    return tuple(f for f in CERT_FLAGS if f in flags)  # one canonical order, so one label
+
 
 def parse_method(spec: str) -> Method:
-    """'sac', 'sacla:0.5', 'sacla' (beta 0.5), 'polyc:0.5' -> Method."""
+    """'sac', 'sacla:0.5', 'sacla' (beta 0.5), 'polyc:0.5', 'cert:0.5', 'cert:0.5:no-cex+true-lie' -> Method."""
     text = spec.strip().lower()
-    name, _, beta_text = text.partition(":")
-    if name not in ("sac", "sacla", "polyc"):
+    name, _, rest = text.partition(":")
+    beta_text, _, flag_text = rest.partition(":")
+    if name not in ("sac", "sacla", "polyc", "cert"):
         raise ConfigError(
-            f"methods: unknown method {spec!r}; use sac, sacla:BETA or polyc:BETA, BETA in [0, 1]"
+            f"methods: unknown method {spec!r}; use sac, sacla:BETA, polyc:BETA or cert:BETA, BETA in [0, 1]"
         )
     if name == "sac":
-        if beta_text:
+        if rest:
             raise ConfigError(f"methods: {spec!r}: sac takes no beta")
         return Method("sac", 0.0)
+    if flag_text and name != "cert":
+        raise ConfigError(f"methods: {spec!r}: only cert takes options")
     try:
         beta = float(beta_text) if beta_text else 0.5
     except ValueError:
         raise ConfigError(f"methods: {spec!r}: beta {beta_text!r} is not a number") from None
     if not (0.0 <= beta <= 1.0) or math.isnan(beta):
         raise ConfigError(f"methods: {spec!r}: beta must lie in [0, 1], got {beta}")
-    return Method(name, beta)
+    return Method(name, beta, _parse_flags(spec, flag_text) if flag_text else ())
 
 
 def parse_methods(specs: str | list[str] | tuple[str, ...]) -> tuple[Method, ...]:
@@ -92,7 +121,8 @@ def _field(default, help: str):
 @dataclasses.dataclass(frozen=True)
 class Config:
     env: str = _field("pendulum", "environment: pendulum or fetch_reach")
-    methods: tuple[str, ...] = _field(("sacla:0.5",), "methods trained side by side: sac, sacla:BETA, polyc:BETA")
+    methods: tuple[str, ...] = _field(("sacla:0.5",),
+                                      "methods side by side: sac, sacla:BETA, polyc:BETA, cert:BETA[:OPTIONS]")
     seeds: int = _field(1, "seeds per method (and sweep point)")
     seed_offset: int = _field(0, "first seed; a run's key depends only on its seed")
     total_steps: int = _field(200_000, "env steps per run")
@@ -124,6 +154,13 @@ class Config:
     wm_lr: float = _field(1e-3, "world-model learning rate (Adam); sweepable")
     wm_min_log_std: float = _field(-10.0, "world-model log-std soft bound, low")
     wm_max_log_std: float = _field(0.5, "world-model log-std soft bound, high")
+    # The cert methods' NLF terms (core/certificate_loss.py); compiled in only when a method
+    # of the program is cert, so the paper's programs are unchanged.
+    cert_kappa: float = _field(0.1, "cert: the decrease margin: V(F(x)) <= (1 - kappa) V(x)")
+    cert_domain_batch: int = _field(256, "cert: certificate-domain samples per NLF step")
+    cert_cex_batch: int = _field(256, "cert: counterexamples kept and moved per run")
+    cert_cex_step: float = _field(0.01, "cert: counterexample ascent step, a fraction of the domain width")
+    cert_cex_refresh: float = _field(0.05, "cert: share of counterexamples redrawn each step")
     # Lie derivative: "sample" draws lie_samples WM next states (the paper's estimator);
     # "mean" uses the WM mean once (cheap variant).
     lie_estimator: str = _field("sample", "Lie derivative from WM draws (sample, the paper's) or the WM mean (mean)")
@@ -161,6 +198,16 @@ class Config:
         for field, values in self.sweep:
             points = [{**p, field: float(v)} for p in points for v in values]
         return points
+
+    @property
+    def certificate_terms(self) -> bool:
+        """Whether the program computes the cert methods' NLF terms (some method is cert)."""
+        return any(m.name == "cert" for m in self.method_objs)
+
+    @property
+    def true_lie_terms(self) -> bool:
+        """Whether the program steps the true env inside the NLF update (a cert run with true-lie)."""
+        return any(m.name == "cert" and "true-lie" in m.flags for m in self.method_objs)
 
     @property
     def num_runs(self) -> int:
@@ -207,6 +254,8 @@ class Config:
         _int_at_least("buffer_size", self.buffer_size, 1)
         _int_at_least("learning_starts", self.learning_starts, 1)
         _int_at_least("lie_samples", self.lie_samples, 1)
+        _int_at_least("cert_domain_batch", self.cert_domain_batch, 1)
+        _int_at_least("cert_cex_batch", self.cert_cex_batch, 1)
         _int_at_least("max_devices", self.max_devices, 0)
         for name in ("log_every", "checkpoint_every", "eval_every"):
             _int_at_least(name, getattr(self, name), 1)
@@ -227,6 +276,9 @@ class Config:
         _in_range("gamma", self.gamma, 0.0, 1.0, include_high=False)
         _in_range("tau", self.tau, 0.0, 1.0, include_low=False)
         _positive_float("nlf_eps", self.nlf_eps, allow_zero=False)
+        _in_range("cert_kappa", self.cert_kappa, 0.0, 1.0, include_high=False)
+        _in_range("cert_cex_step", self.cert_cex_step, 0.0, 1.0)
+        _in_range("cert_cex_refresh", self.cert_cex_refresh, 0.0, 1.0)
         for name in ("actor_hidden", "critic_hidden", "nlf_hidden", "wm_hidden"):
             widths = getattr(self, name)
             if not isinstance(widths, tuple) or not widths or not all(
@@ -413,18 +465,28 @@ class RunHyperparams(NamedTuple):
     alpha_lr: jnp.ndarray
     nlf_lr: jnp.ndarray
     wm_lr: jnp.ndarray
+    # the cert methods' NLF terms (Method.certificate_weights); 0 for the paper's methods
+    kappa: jnp.ndarray = 0.0
+    w_domain: jnp.ndarray = 0.0
+    w_cex: jnp.ndarray = 0.0
+    w_true_lie: jnp.ndarray = 0.0
 
 
 def run_hyperparams(config: Config) -> RunHyperparams:
     """Stacked per-run hyperparameters, method-major (matches Config.runs())."""
     rows = config.runs()
     methods = {m.label: m for m in config.method_objs}
-    weights = [methods[r["method"].split(" ")[0]].weights for r in rows]
-    w = jnp.asarray(weights, jnp.float32)
+    of_run = [methods[r["method"].split(" ")[0]] for r in rows]
+    w = jnp.asarray([m.weights for m in of_run], jnp.float32)
+    c = jnp.asarray([m.certificate_weights(config.cert_kappa) for m in of_run], jnp.float32)
     per_run = lambda field: jnp.asarray([r.get(field, getattr(config, field)) for r in rows], jnp.float32)
     return RunHyperparams(
         w_r=w[:, 0],
         w_L=w[:, 1],
         w_P=w[:, 2],
         **{field: per_run(field) for field in SWEEPABLE},
+        kappa=c[:, 0],
+        w_domain=c[:, 1],
+        w_cex=c[:, 2],
+        w_true_lie=c[:, 3],
     )

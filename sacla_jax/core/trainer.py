@@ -17,10 +17,11 @@ from jax.sharding import NamedSharding, PartitionSpec
 import envs
 from envs.wrappers import AutoReset
 from sacla_jax.core.buffer import Buffer, Transition, buffer_add, buffer_init, buffer_sample
-from sacla_jax.core.config import Config, RunHyperparams, run_hyperparams
+from sacla_jax.core.config import Config, ConfigError, RunHyperparams, run_hyperparams
 from sacla_jax.core.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
 from sacla_jax.core.update import (
     METRIC_NAMES,
+    CertTerms,
     LearnerState,
     init_learner,
     make_networks,
@@ -149,14 +150,32 @@ def make_run_step(config: Config, env, nets, update):
     return run_step
 
 
+def cert_terms(config: Config, env) -> CertTerms | None:
+    """The env's certificate domain for the cert methods' NLF terms; None without a cert method."""
+    if not config.certificate_terms:
+        return None
+    raw = env.unwrapped
+    if not (hasattr(raw, "certificate_domain") and hasattr(raw, "sample_certificate_states")):
+        raise ConfigError(f"methods: cert needs the env's certificate domain (certificate_domain, "
+                          f"sample_certificate_states), which {config.env} does not define")
+    if config.true_lie_terms and not getattr(raw, "reset_to_is_exact", False):
+        raise ConfigError(f"methods: true-lie steps the env from any state, but {config.env}'s reset_to "
+                          "does not start exactly at a given state; use cert without true-lie there")
+    lo, hi = (jnp.asarray(bound, jnp.float32) for bound in raw.certificate_domain())
+    true_step = jax.vmap(lambda x, u: raw.step(raw.reset_to(x), u).obs) if config.true_lie_terms else None
+    return CertTerms(raw.sample_certificate_states, lo, hi, true_step)
+
+
 def _make_init(config: Config, env, nets, mesh, num_padded: int):
     """(init(keys, hp=None) -> TrainState placed on the mesh, state_shardings(shape))."""
     obs_size, action_size = env.observation_size, env.action_size
     capacity = config.buffer_capacity
 
+    cert = cert_terms(config, env)
+
     def init_run(key, hp: RunHyperparams) -> RunState:
         k_learner, k_env, k_run = jax.random.split(key, 3)
-        learner = init_learner(nets, config, k_learner, obs_size, action_size)
+        learner = init_learner(nets, config, k_learner, obs_size, action_size, cert)
         return RunState(
             learner, env.reset(k_env), buffer_init(capacity, obs_size, action_size), k_run, hp, healthy()
         )
@@ -207,7 +226,7 @@ def _jit_chunk(run_step, chunk_shardings, compiler_options: tuple):
 def _make_train(config: Config, env) -> Trainer:
     env = AutoReset(env if env is not None else envs.make(config.env))
     nets = make_networks(config, env.observation_size, env.action_size)
-    update = make_update(nets, config, jax.vmap(env.unwrapped.equilibrium), env.action_size)
+    update = make_update(nets, config, jax.vmap(env.unwrapped.equilibrium), env.action_size, cert_terms(config, env))
     mesh = runs_mesh(config.num_runs, config.max_devices)
     num_padded = padded_runs(config.num_runs, mesh)
     init_sharded, state_shardings = _make_init(config, env, nets, mesh, num_padded)

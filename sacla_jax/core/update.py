@@ -7,16 +7,17 @@ per-run `RunHyperparams`, so this function is vmapped over runs as it is.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from sacla_jax.core import lyapunov, sac
+from sacla_jax.core import certificate_loss, lyapunov, sac
 from sacla_jax.core.buffer import Transition
 from sacla_jax.core.config import Config, RunHyperparams
-from sacla_jax.core.networks import Actor, LyapunovNet, TwinCritic, WorldModel, tanh_gaussian
+from sacla_jax.core.networks import Actor, LyapunovNet, TwinCritic, WorldModel, deterministic_action, tanh_gaussian
 from sacla_jax.core.world_model import gaussian_nll
 
 
@@ -40,6 +41,18 @@ class OptStates(NamedTuple):
 class LearnerState(NamedTuple):
     params: Params
     opt: OptStates
+    # the cert methods' counterexamples, (cert_cex_batch, d), moved every step; (0, d) in a
+    # program without a cert method
+    cex: jax.Array
+
+
+class CertTerms(NamedTuple):
+    """What the cert methods' NLF terms take from the env (the trainer builds it)."""
+
+    sample_states: Callable  # (key, n) -> (n, d) uniform states of the env's certificate domain
+    lo: jax.Array  # (d,) the domain box: the counterexamples stay in it
+    hi: jax.Array
+    true_step: Callable | None  # (x (n, d), u (n, a)) -> x' (n, d): the env's step from x; for true-lie
 
 
 METRIC_NAMES = (
@@ -52,6 +65,7 @@ METRIC_NAMES = (
     "mean_v",
     "neg_lie_share",
     "shaped_reward",
+    "cert_violation",  # cert: share of domain samples where V falls by less than kappa V (0 elsewhere)
 )
 
 
@@ -83,7 +97,8 @@ def _apply(params, grads, opt_state, lr):
     return params, opt_state
 
 
-def init_learner(nets: Networks, config: Config, key, obs_size: int, action_size: int):
+def init_learner(nets: Networks, config: Config, key, obs_size: int, action_size: int,
+                 cert: CertTerms | None = None):
     k_actor, k_critic, k_nlf, k_wm = jax.random.split(key, 4)
     obs = jnp.zeros((1, obs_size))
     act = jnp.zeros((1, action_size))
@@ -102,7 +117,11 @@ def init_learner(nets: Networks, config: Config, key, obs_size: int, action_size
         wm=_ADAM.init(params.wm),
         alpha=_ADAM.init(params.log_alpha),
     )
-    return LearnerState(params, opt)
+    if config.certificate_terms:  # its own key: the paper's programs draw exactly as before
+        cex = cert.sample_states(jax.random.fold_in(key, 5), config.cert_cex_batch)
+    else:
+        cex = jnp.zeros((0, obs_size), jnp.float32)
+    return LearnerState(params, opt, cex)
 
 
 def actor_forward(nets: Networks, actor_params, x, next_obs):
@@ -140,16 +159,46 @@ def _wm_draws(nets: Networks, config: Config, wm_params, x, u, noise_key):
     return jax.lax.stop_gradient(draws)
 
 
-def _nlf_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, x, g, draws):
-    """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3)."""
+def _nlf_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, x, g, draws, cert_batch=None):
+    """1. Minimise the Lyapunov risk; gradients through V(x~') and V(x) (eq. 3). A cert
+    program adds its margin and the certificate terms on `cert_batch` (_CertBatch)."""
 
     def loss(nlf_params):
-        lie, v_x, v_g = lyapunov.lie_terms(_v_fn(nets, nlf_params), x, g, draws)
-        return lyapunov.lyapunov_risk(lie, v_g), (lie, v_x)
+        v_fn = _v_fn(nets, nlf_params)
+        lie, v_x, v_g = lyapunov.lie_terms(v_fn, x, g, draws)
+        if cert_batch is None:
+            return lyapunov.lyapunov_risk(lie, v_g), (lie, v_x, jnp.zeros(()))
+        hinge = jax.nn.relu(cert_batch.excess(v_fn, hp))
+        n = cert_batch.num_domain
+        terms = hp.w_domain * jnp.mean(hinge[:n]) + hp.w_cex * jnp.mean(hinge[n:])
+        value = certificate_loss.risk_with_margin(lie, v_x, v_g, hp.kappa) + terms
+        return value, (lie, v_x, jnp.mean(hinge[:n] > 0))
 
-    (value, (lie, v_x)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
+    (value, (lie, v_x, violation)), grads = jax.value_and_grad(loss, has_aux=True)(p.nlf)
     params, opt_state = _apply(p.nlf, grads, opt.nlf, hp.nlf_lr)
-    return params, opt_state, value, lie, v_x
+    return params, opt_state, value, lie, v_x, violation
+
+
+class _CertBatch(NamedTuple):
+    """The states of one step's certificate terms: `num_domain` fresh domain samples, then the
+    counterexamples, with their closed-loop next states by the WM mean and (true-lie) by the
+    env; all constants for the NLF's gradient."""
+
+    states: jax.Array  # (n + c, d)
+    goals: jax.Array
+    next_wm: jax.Array
+    next_true: jax.Array | None
+    num_domain: int
+
+    def excess(self, v_fn, hp: RunHyperparams):
+        """(n + c,) certificate_loss.relative_excess by the WM's step, or mixed with the env's
+        by w_true_lie."""
+        v = v_fn(self.states, self.goals)
+        wm = certificate_loss.relative_excess(v, v_fn(self.next_wm, self.goals), hp.kappa)
+        if self.next_true is None:
+            return wm
+        true = certificate_loss.relative_excess(v, v_fn(self.next_true, self.goals), hp.kappa)
+        return (1.0 - hp.w_true_lie) * wm + hp.w_true_lie * true
 
 
 def _wm_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, batch: Transition):
@@ -194,12 +243,45 @@ def _alpha_step(p: Params, opt: OptStates, hp: RunHyperparams, logp, target_entr
     return _apply(p.log_alpha, grad, opt.alpha, hp.alpha_lr)
 
 
-def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
-    """update(learner_state, batch, hp, key) -> (learner_state, metrics dict)."""
+def _closed_loop_next(nets: Networks, actor_params, wm_params, cert: CertTerms, x, with_true: bool):
+    """The closed loop's next state from x under the deterministic action tanh(mean): by the
+    WM mean, and by the env's step when `with_true` (else None)."""
+    u = deterministic_action(nets.actor.apply(actor_params, x))
+    next_wm = nets.wm.apply(wm_params, x, u)[0]
+    return next_wm, (cert.true_step(x, u) if with_true else None)
+
+
+def _cert_batch(nets: Networks, config: Config, cert: CertTerms, equilibrium, p: Params, cex, key) -> _CertBatch:
+    states = jnp.concatenate([cert.sample_states(key, config.cert_domain_batch), cex])
+    next_wm, next_true = jax.lax.stop_gradient(
+        _closed_loop_next(nets, p.actor, p.wm, cert, states, config.true_lie_terms))
+    return _CertBatch(states, equilibrium(states), next_wm, next_true, config.cert_domain_batch)
+
+
+def _move_counterexamples(nets: Networks, config: Config, cert: CertTerms, equilibrium, p: Params,
+                          hp: RunHyperparams, cex, key):
+    """One ascent step of every counterexample on the violation of the updated NLF (before its
+    hinge, so that satisfied points move too), then a share of them redrawn from the domain."""
+
+    def violation(y):
+        next_wm, next_true = _closed_loop_next(nets, p.actor, p.wm, cert, y, config.true_lie_terms)
+        return _CertBatch(y, equilibrium(y), next_wm, next_true, 0).excess(_v_fn(nets, p.nlf), hp)
+
+    k_fresh, k_keep = jax.random.split(key)
+    moved = certificate_loss.ascend(cex, violation, cert.lo, cert.hi, config.cert_cex_step)
+    fresh = cert.sample_states(k_fresh, cex.shape[0])
+    return jax.lax.stop_gradient(certificate_loss.refresh(moved, fresh, k_keep, config.cert_cex_refresh))
+
+
+def make_update(nets: Networks, config: Config, equilibrium, action_size: int, cert: CertTerms | None = None):
+    """update(learner_state, batch, hp, key) -> (learner_state, metrics dict). A program with
+    a cert method needs `cert` (the env's certificate domain)."""
     target_entropy = -float(action_size)
+    if config.certificate_terms and cert is None:
+        raise ValueError("make_update: a program with a cert method needs the env's CertTerms")
 
     def update(state: LearnerState, batch: Transition, hp: RunHyperparams, key):
-        p, opt = state
+        p, opt, cex = state
         k_pi, k_noise, k_next, k_new = jax.random.split(key, 4)
         x = batch.obs
         g = equilibrium(x)
@@ -212,8 +294,12 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         u = jax.lax.stop_gradient(tanh_gaussian(*pi_x).sample(seed=k_pi))
 
         with jax.named_scope("nlf_update"):
-            nlf_params, nlf_opt, nlf_loss, lie_old, v_old = _nlf_step(
-                nets, p, opt, hp, x, g, _wm_draws(nets, config, p.wm, x, u, k_noise)
+            cert_batch, k_cex = None, None
+            if config.certificate_terms:  # keys of their own: the paper's programs draw as before
+                k_domain, k_cex = jax.random.split(jax.random.fold_in(key, 7))
+                cert_batch = _cert_batch(nets, config, cert, equilibrium, p, cex, k_domain)
+            nlf_params, nlf_opt, nlf_loss, lie_old, v_old, violation = _nlf_step(
+                nets, p, opt, hp, x, g, _wm_draws(nets, config, p.wm, x, u, k_noise), cert_batch
             )
         wm_params, wm_opt, wm_loss = jax.named_call(_wm_step, name="wm_update")(nets, p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
@@ -232,10 +318,11 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
         with jax.named_scope("target_update"):
             critic_target = optax.incremental_update(critic_params, p.critic_target, hp.tau)
 
-        new_state = LearnerState(
-            Params(actor_params, critic_params, critic_target, nlf_params, wm_params, log_alpha),
-            OptStates(actor_opt, critic_opt, nlf_opt, wm_opt, alpha_opt),
-        )
+        new_params = Params(actor_params, critic_params, critic_target, nlf_params, wm_params, log_alpha)
+        if config.certificate_terms:
+            with jax.named_scope("counterexamples"):
+                cex = _move_counterexamples(nets, config, cert, equilibrium, new_params, hp, cex, k_cex)
+        new_state = LearnerState(new_params, OptStates(actor_opt, critic_opt, nlf_opt, wm_opt, alpha_opt), cex)
         metrics = {
             "critic_loss": critic_loss,
             "actor_loss": actor_loss,
@@ -246,6 +333,7 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int):
             "mean_v": jnp.mean(v_old),
             "neg_lie_share": jnp.mean(lie_old < 0),
             "shaped_reward": jnp.mean(reward),
+            "cert_violation": violation,
         }
         return new_state, metrics
 

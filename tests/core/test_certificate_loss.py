@@ -101,6 +101,7 @@ def test_cert_methods_are_data_and_the_papers_methods_get_zero_weights():
     assert config.certificate_terms and config.true_lie_terms
     assert not preset("pendulum", methods=("sac", "sacla:0.5")).certificate_terms
     assert parse_method("cert:0.5:true-lie+no-cex").label == "cert:0.5:no-cex+true-lie"
-    for bad, message in (("cert:0.5:fast", "unknown cert option 'fast'"), ("sacla:0.5:no-cex", "only cert takes options")):
+    bad_specs = (("cert:0.5:fast", "unknown cert option 'fast'"), ("sacla:0.5:no-cex", "only cert takes options"))
+    for bad, message in bad_specs:
         with pytest.raises(ConfigError, match=message):
             parse_method(bad)

@@ -436,6 +436,12 @@ class FetchReach(Env):
     goal_box = TARGET_RANGE
     arrow_points_per_axis = 8
     roa_figure = "arrows"
+    # The stability evaluation's rollouts (sacla_jax/eval/basin.py): a start succeeds when the
+    # grip stays within DISTANCE_THRESHOLD of the goal over the last `basin_window` of
+    # `basin_horizon` steps.
+    basin_horizon = MAX_EPISODE_STEPS  # steps rolled out per start: the episode length
+    basin_window = 10  # last steps that must all lie within the threshold
+    basin_point_set = "goalbox"  # the roa_point_sets entry the rollouts start from (the arm can reach it)
 
     def __init__(self, reward_type: str = "sparse", contacts: str = "table",
                  iterations: int = 3, ls_iterations: int = 1, weld_jdot: bool = True,
@@ -592,6 +598,23 @@ class FetchReach(Env):
         goal = obs[..., 3:6]
         return (obs.at[..., 0:3].set(goal).at[..., 6:9].set(goal)
                 .at[..., 11:16].set(0.0))
+
+    def stability_error(self, obs: jax.Array) -> jax.Array:
+        """||grip_pos - desired_goal|| / DISTANCE_THRESHOLD: <= 1 within the success distance."""
+        obs = jnp.asarray(obs)
+        return jnp.linalg.norm(obs[..., 6:9] - obs[..., 3:6], axis=-1) / DISTANCE_THRESHOLD
+
+    def task_violation(self, obs: jax.Array) -> jax.Array:
+        """Always False: a Fetch episode never terminates."""
+        return jnp.zeros(jnp.shape(obs)[:-1], bool)
+
+    def at_limit(self, obs: jax.Array) -> jax.Array:
+        """Always False: no limit stop is singled out for Fetch."""
+        return jnp.zeros(jnp.shape(obs)[:-1], bool)
+
+    def point_subsets(self, points) -> dict:
+        """{"all"}: an (n,) numpy bool mask of test points (n, 16); no subset is singled out."""
+        return {"all": np.ones(np.shape(points)[0], bool)}
 
     def roa_goal(self) -> np.ndarray:
         """The fixed goal of the ROA grids: the centre of the goal distribution, i.e. the

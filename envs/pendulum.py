@@ -49,6 +49,15 @@ class InvertedPendulum(Env):
     roa_box = 2.0
     roa_points_per_axis = 71
     roa_figure = "phase"
+    # The stability evaluation's rollouts (sacla_jax/eval/basin.py): a start converges when,
+    # over the last `basin_window` of `basin_horizon` steps, |theta| <= theta_tolerance and
+    # |theta_dot| <= theta_dot_tolerance; |x| >= rail_limit counts as leaning on the rail stop.
+    theta_tolerance = 0.01  # rad
+    theta_dot_tolerance = 0.05  # rad/s
+    rail_limit = 0.95  # m, of the slider's +-1 m range
+    basin_horizon = max_episode_steps  # steps rolled out per start: the episode length
+    basin_window = 100  # last steps that must all lie in the tolerance box
+    basin_point_set = "main"  # the roa_point_sets entry the rollouts start from
 
     def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled",
                  loops: bool | None = None):
@@ -202,6 +211,30 @@ class InvertedPendulum(Env):
     def equilibrium(self, obs: jax.Array) -> jax.Array:
         """The goal state g for `obs`: theta = theta_dot = 0, cart position/velocity kept."""
         return jnp.asarray(obs).at[..., jnp.array(self.equilibrium_columns)].set(0.0)
+
+    def stability_error(self, obs: jax.Array) -> jax.Array:
+        """max(|theta| / theta_tolerance, |theta_dot| / theta_dot_tolerance): <= 1 inside the
+        tolerance box around g (NaN for a non-finite obs)."""
+        obs = jnp.asarray(obs)
+        return jnp.maximum(jnp.abs(obs[..., 1]) / self.theta_tolerance,
+                           jnp.abs(obs[..., 3]) / self.theta_dot_tolerance)
+
+    def task_violation(self, obs: jax.Array) -> jax.Array:
+        """|theta| > theta_limit: where an episode terminates (the task fails)."""
+        return jnp.abs(jnp.asarray(obs)[..., 1]) > self.theta_limit
+
+    def at_limit(self, obs: jax.Array) -> jax.Array:
+        """|x| >= rail_limit: the cart at (or against) the end of its rail."""
+        return jnp.abs(jnp.asarray(obs)[..., 0]) >= self.rail_limit
+
+    def point_subsets(self, points) -> dict:
+        """{"all", "feasible", "train_band"}: (n,) numpy bool masks of test points (n, 4);
+        feasible: |theta| within the hinge's joint range (+-pi/2); train_band: |theta| <=
+        theta_limit, where training episodes live (they terminate beyond it)."""
+        theta = np.abs(np.asarray(points)[:, 1])
+        hinge_range = float(self.mj_model.jnt_range[self.mj_model.joint("hinge").id, 1])
+        return {"all": np.ones(theta.shape, bool), "feasible": theta <= hinge_range,
+                "train_band": theta <= self.theta_limit}
 
     def roa_point_sets(self, box: float | None = None, points_per_axis: int | None = None) -> dict:
         """{"main": PointSet} of the (theta, theta_dot) grid (default the paper's)."""

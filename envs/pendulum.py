@@ -58,6 +58,11 @@ class InvertedPendulum(Env):
     basin_horizon = max_episode_steps  # steps rolled out per start: the episode length
     basin_window = 100  # last steps that must all lie in the tolerance box
     basin_point_set = "main"  # the roa_point_sets entry the rollouts start from
+    # The cert methods' domain (sacla_jax/core/certificate_loss.py): states on the rail with
+    # cart speeds up to cert_speed, theta within the hinge's range, |theta_dot| <= cert_spin.
+    cert_speed = 2.0  # m/s
+    cert_spin = 2.0  # rad/s, as the paper's test grid
+    reset_to_is_exact = True  # reset_to(obs) starts at obs itself, so the env can step from any state
 
     def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled",
                  loops: bool | None = None):
@@ -226,6 +231,18 @@ class InvertedPendulum(Env):
     def at_limit(self, obs: jax.Array) -> jax.Array:
         """|x| >= rail_limit: the cart at (or against) the end of its rail."""
         return jnp.abs(jnp.asarray(obs)[..., 0]) >= self.rail_limit
+
+    def certificate_domain(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the observation [x, theta, x_dot, theta_dot] over the cert domain."""
+        rail = float(self.mj_model.jnt_range[self.mj_model.joint("slider").id, 1])
+        hinge = float(self.mj_model.jnt_range[self.mj_model.joint("hinge").id, 1])
+        hi = np.array([rail, hinge, self.cert_speed, self.cert_spin], np.float32)
+        return -hi, hi
+
+    def sample_certificate_states(self, key: jax.Array, n: int) -> jax.Array:
+        """(n, 4) states drawn uniformly from the cert domain."""
+        lo, hi = self.certificate_domain()
+        return jax.random.uniform(key, (n, 4), minval=lo, maxval=hi)
 
     def point_subsets(self, points) -> dict:
         """{"all", "feasible", "train_band"}: (n,) numpy bool masks of test points (n, 4);

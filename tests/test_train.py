@@ -633,3 +633,41 @@ def test_the_command_line_exits_0_when_done_and_130_when_interrupted(tmp_path):
     assert proc.returncode == 130, out + err
     last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"]
     assert latest_step(run / "checkpoints") == last < 100_000 and not (run / "summary.json").exists()
+
+
+def _train_cert(methods):
+    config = preset("pendulum", methods=methods, seeds=1, **{**TINY, "total_steps": 300}, cert_domain_batch=16,
+                    cert_cex_batch=8)
+    trainer = make_train(config)
+    state = trainer.init(run_keys(config))
+    start = np.asarray(state.runs.learner.cex)[: config.num_runs]
+    state, metrics = trainer.run_chunk(state, 300)
+    return config, start, state, metrics
+
+
+def _check_cert_runs(pendulum, config, start, state, metrics):
+    r = config.num_runs
+    assert start.shape == (r, 8, 4)
+    cex = np.asarray(state.runs.learner.cex)[:r]
+    lo, hi = pendulum.certificate_domain()
+    assert np.all(cex >= lo - 1e-6) and np.all(cex <= hi + 1e-6)
+    assert not np.allclose(cex[-1], start[-1])  # moved (and partly redrawn) by the cert run
+    # the share of domain samples where V falls by less than kappa V: logged for every run of
+    # a cert program (a SAC run's V is measured too, though it does not learn from it)
+    violation = np.asarray(metrics["cert_violation"])[-50:, :r]
+    assert np.all((violation >= 0) & (violation <= 1)) and violation[:, 1:].max() > 0
+    assert not np.any(np.asarray(state.runs.health.failed)[:r])
+    for name in ("nlf_loss", "critic_loss"):
+        assert np.all(np.isfinite(np.asarray(metrics[name])[:, :r])), name
+
+
+def test_cert_methods_train_beside_the_papers_in_one_program(pendulum):
+    """A cert run trains in the same vmapped program as SAC: finite, its counterexamples move
+    and stay in the env's certificate domain, the violation share is logged."""
+    _check_cert_runs(pendulum, *_train_cert(("sac", "cert:0.5")))
+
+
+@pytest.mark.slow
+def test_cert_with_the_true_step_lie_derivative_trains(pendulum):
+    # the env's step inside the NLF update and the counterexamples' ascent: a long compile
+    _check_cert_runs(pendulum, *_train_cert(("cert:0.5", "cert:0.5:no-cex+true-lie")))

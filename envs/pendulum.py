@@ -62,6 +62,13 @@ class InvertedPendulum(Env):
     # cart speeds up to cert_speed, theta within the hinge's range, |theta_dot| <= cert_spin.
     cert_speed = 2.0  # m/s
     cert_spin = 2.0  # rad/s, as the paper's test grid
+    # The stability certificate's domain D (sacla_jax/eval/certificate.py), one (lo, hi) per
+    # observation axis: theta and theta_dot over the ROA test box; the cart within 0.9 m of
+    # the rail's centre (a cart that reaches the stop within a step is kicked back and kicks
+    # the pole, which caps any level there); x_dot replaced by the rollouts' largest |x_dot|.
+    certificate_box = ((-0.9, 0.9), (-2.0, 2.0), (-2.0, 2.0), (-2.0, 2.0))
+    certificate_rollout_axes = (2,)
+    basin_tolerance = ((1, theta_tolerance), (3, theta_dot_tolerance))
     reset_to_is_exact = True  # reset_to(obs) starts at obs itself, so the env can step from any state
 
     def __init__(self, solver_iterations: int = 2, ls_iterations: int = 4, solver: str = "unrolled",

@@ -12,6 +12,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -19,7 +22,8 @@ import numpy as np
 
 from sacla_jax import settings
 from sacla_jax.core.config import ConfigError
-from sacla_jax.eval import roa
+from sacla_jax.eval import basin, certificate, roa, stability
+from sacla_jax.eval import certify as certify_core
 from sacla_jax.eval.schema import (
     POINTS_PREFIX,
     SCALAR_PREFIXES,
@@ -50,6 +54,9 @@ class EvalSettings:
     surface: bool = True
     surface_samples: int = 100
     surface_steps: int | None = None  # default: the episode length, at most 100
+    stability: bool = False  # the true basin by rollouts and the stability numbers (docs/stability.md)
+    horizon: int | None = None  # the basin rollouts' T (default the env's basin_horizon)
+    certificate: bool = True  # with stability: certify each run's V_set sublevel set (eval/certificate.py)
 
     def validate(self, run: Path) -> EvalSettings:
         """Check every value before anything is loaded; the message names the flag."""
@@ -66,6 +73,7 @@ class EvalSettings:
             raise ConfigError(f"--eq-radius: must be a finite distance >= 0, got {self.eq_radius}")
         _positive_int("--surface-samples", self.surface_samples)
         _positive_int("--surface-steps", self.surface_steps)
+        _positive_int("--horizon", self.horizon)
         if self.checkpoint is not None:
             steps = checkpoint_steps(run)
             if self.checkpoint not in steps:
@@ -212,7 +220,7 @@ def _evaluate_point_sets(run: _Loaded, rows, key, sets: dict, figure_only: dict,
     figure-only sets) each set's description and its per-run numbers, recorded into rows."""
     seeds = [row["seed"] for row in run.runs]
     arrays: dict[str, np.ndarray] = {}
-    described = {}
+    described, results = {}, {}
     for i, ps in enumerate([*sets.values(), *figure_only.values()]):
         fn = roa.make_batched_evaluator(run.env, run.nets, ps.points, estimators=opts.estimators,
                                         num_samples=num_samples, eq_tol=eq_radius)
@@ -223,14 +231,97 @@ def _evaluate_point_sets(run: _Loaded, rows, key, sets: dict, figure_only: dict,
                        if not name.startswith(SCALAR_PREFIXES)})
         if ps.name in figure_only:
             continue
-        described[ps.name] = ps.info()
+        described[ps.name], results[ps.name] = ps.info(), res
         _record_point_set(rows, res, opts.estimators, ps.suffix, ps.name, log)
-    return arrays, described
+    return arrays, described, results
 
 
-def _roa_json(run_dir, run: _Loaded, opts: EvalSettings, num_samples, eq_radius, described, rows) -> dict:
+def _stability(run: _Loaded, rows, sets: dict, results: dict, opts: EvalSettings, log) -> tuple[dict, list]:
+    """The basin rollouts from the env's basin point set, each run's certificate (unless
+    opts.certificate is off) and its soundness audit, and each run's stability numbers
+    (eval/stability.py) into rows. Returns (per-point arrays for roa_points.npz, one
+    certificate summary per run for roa.json; [] without certificates)."""
+    name = run.env.basin_point_set
+    if name not in sets:
+        raise ConfigError(f"--stability: the rollouts start from the {name!r} points, which this evaluation "
+                          f"does not have (leave out --box)")
+    ps, res = sets[name], results[name]
+    horizon = opts.horizon or run.env.basin_horizon
+    log(f"stability: rolling out {ps.points.shape[0]} starts x {len(run.runs)} run(s) for 2 x {horizon} steps...")
+    start = time.perf_counter()
+    per_point = jax.device_get(basin.make_batched_basin_evaluator(run.env, run.nets, ps.points, horizon)(run.params))
+    log(f"stability: rollouts took {time.perf_counter() - start:.0f} s")
+    subsets = run.env.point_subsets(np.asarray(ps.points))
+    lies = {e: res[f"lie_{e}"] for e in opts.estimators}
+    summaries, certify = [], opts.certificate
+    if certify and certificate.missing_attributes(run.env):
+        log(f"certificate: skipped, {type(run.env).__name__} does not describe a certificate domain "
+            f"(lacks {', '.join(certificate.missing_attributes(run.env))})")
+        certify = False
+    per_run = [{k: v[r] for k, v in per_point.items()} for r in range(len(rows))]
+    certs = [None] * len(rows)
+    if certify:
+        # the search is host-side numpy around batched MJX steps: runs in threads use more cores
+        with ThreadPoolExecutor(_certificate_workers(len(rows))) as pool:
+            certs = list(pool.map(lambda r: _certify_one(run, r, ps.points, subsets, per_run[r], log),
+                                  range(len(rows))))
+    for r, row in enumerate(rows):
+        one = per_run[r]
+        cert = None
+        if certs[r] is not None:
+            cert, summary = certs[r]
+            summaries.append(summary)
+            row.update(stab_cert_level=cert.c_cert, stab_cert_hole_level=cert.hole_level,
+                       stab_cert_violations=summary["audit"]["violations"],
+                       stab_cert_seconds=cert.timings["total"])
+        numbers = stability.run_stability(one, res["v"][r], {e: lie[r] for e, lie in lies.items()}, subsets,
+                                          None if cert is None else cert.c_cert)
+        row.update({k: _finite_or_none(v) for k, v in numbers.items()})
+    arrays = {f"basin_{k}{ps.suffix}": np.asarray(v) for k, v in per_point.items()}
+    arrays.update({f"subset_{k}{ps.suffix}": np.asarray(v) for k, v in subsets.items()})
+    return arrays, summaries
+
+
+def _certificate_workers(num_runs: int) -> int:
+    """Certificates computed at once: one per two cores (a search keeps about two busy)."""
+    return max(1, min(num_runs, (os.cpu_count() or 1) // 2))
+
+
+# V along a rollout is computed in float32 by the network; the audit allows its rounding
+# (relative) before it calls a certified path one that left its level set.
+AUDIT_V_ROUNDING = 1e-6
+
+
+def _certify_one(run: _Loaded, r: int, points, subsets: dict, one: dict, log):
+    """Run r's certificate and its audit against the rollouts `one` (basin_core's keys):
+    every certified start must converge, keep V_set below max(c_cert, c_hole), and keep
+    the state in D (the certificate's stated assumption on the free axes)."""
+    params = jax.tree_util.tree_map(lambda a: a[r], run.params)
+    label = f"{run.runs[r]['method']} seed {run.runs[r]['seed']}"
+    log(f"certificate: {label}...")
+    cert = certificate.certify_run(run.env, run.nets, params, points=points, masks=subsets)
+    v0 = certificate.v_set_fn(run.env, run.nets, params)(points)
+    max_v = np.asarray(one["max_v"], float)
+    v_paths = np.stack([v0, max_v * (1 - AUDIT_V_ROUNDING)], 1)
+    max_abs = np.asarray(one["max_abs"], float)
+    in_domain = np.all((max_abs <= -cert.lo) & (max_abs <= cert.hi), -1)
+    audit = certify_core.audit(v_paths, cert.c_cert, np.asarray(one["converged"], bool) & in_domain,
+                               cert.hole_level)
+    summary = {"method": run.runs[r]["method"], "seed": run.runs[r]["seed"], **cert.summary(),
+               "audit": {"certified": int(audit.certified.sum()), "violations": len(audit.violations),
+                         "left_level_set": len(audit.left), "not_converged_or_left_domain": len(audit.not_converged),
+                         "violating_points": np.asarray(points)[audit.violations[:20]].tolist()}}
+    verdict = "sound" if audit.ok else f"{len(audit.violations)} SOUNDNESS VIOLATION(S)"
+    log(f"certificate: {label}: c_cert {cert.c_cert:.4g} (hole {cert.hole_level:.3g}), "
+        f"{int(audit.certified.sum())} test points certified, audit {verdict}, {cert.timings['total']:.0f} s"
+        + (f"; {cert.zero_reason}" if cert.zero_reason else ""))
+    return cert, summary
+
+
+def _roa_json(run_dir, run: _Loaded, opts: EvalSettings, num_samples, eq_radius, described, rows,
+              certificates=()) -> dict:
     """roa.json: the evaluation's settings, every run's numbers and the per-method summary."""
-    return {
+    out = {
         "run_dir": str(run_dir),
         "env": run.config.env,
         "step": int(run.step),
@@ -248,6 +339,9 @@ def _roa_json(run_dir, run: _Loaded, opts: EvalSettings, num_samples, eq_radius,
         "runs": rows,
         "methods": summarize(rows, summary_keys(rows)),
     }
+    if certificates:
+        out["certificates"] = list(certificates)  # one per run, in the order of runs
+    return out
 
 
 def evaluate_run(run_dir: Path, opts: EvalSettings = EvalSettings(), out_dir: Path | None = None,
@@ -283,12 +377,17 @@ def _evaluate_locked(run_dir: Path, opts: EvalSettings, out_dir, log) -> dict:
     log(f"evaluating {len(run.runs)} run(s) of {run_dir} at step {run.step}: "
         f"{', '.join(opts.estimators)}, K={num_samples} (compiling first)...")
     rows = [dict(r) for r in run.runs]
-    arrays, described = _evaluate_point_sets(run, rows, key, sets, figure_only, opts, num_samples, eq_radius, log)
+    arrays, described, results = _evaluate_point_sets(run, rows, key, sets, figure_only, opts, num_samples,
+                                                       eq_radius, log)
+    certificates = []
+    if opts.stability:
+        stability_arrays, certificates = _stability(run, rows, sets, results, opts, log)
+        arrays.update(stability_arrays)
     if opts.surface:
         arrays.update(_surface_arrays(run.env, run.nets, run.params, run.runs, jax.random.fold_in(key, 1000), opts))
     arrays["run_method"] = np.array([r["method"] for r in run.runs])
     arrays["run_seed"] = np.array([r["seed"] for r in run.runs])
-    result = _roa_json(run_dir, run, opts, num_samples, eq_radius, described, rows)
+    result = _roa_json(run_dir, run, opts, num_samples, eq_radius, described, rows, certificates)
     out = run_dir if out_dir is None else Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_npz_atomic(out / "roa_points.npz", arrays)

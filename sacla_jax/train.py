@@ -20,11 +20,11 @@ import jax
 import numpy as np
 
 from sacla_jax import settings
-from sacla_jax.core.config import Config, ConfigError
+from sacla_jax.core.config import Config, ConfigError, run_hyperparams
 from sacla_jax.core.trainer import HEALTH_QUANTITIES, make_train, run_keys, summarize_chunk
 from sacla_jax.eval.roa import make_training_eval
 from sacla_jax.progress import Progress, hms, method_table, print_table
-from sacla_jax.rundir.checkpoint import Checkpointer, latest_step, restore_state
+from sacla_jax.rundir.checkpoint import Checkpointer, hyperparams_fill, latest_step, restore_state
 from sacla_jax.rundir.files import write_json_atomic
 from sacla_jax.rundir.layout import RunDirError, create_run_dir, prepare_run_dir, truncate_metrics
 from sacla_jax.rundir.lock import hold
@@ -124,7 +124,8 @@ def _initial_state(config: Config, trainer, out: Path, resume: bool, log):
     state = trainer.init(run_keys(config))
     step = 0
     if resume and latest_step(out / "checkpoints") is not None:
-        restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs)
+        restored, step = restore_state(out / "checkpoints", state, num_runs=config.num_runs,
+                                       fill=hyperparams_fill(run_hyperparams(config)))
         # Back onto the devices, laid out exactly like a fresh state (runs axis sharded).
         state = jax.device_put(restored, jax.tree_util.tree_map(lambda x: x.sharding, state))
         truncate_metrics(out / "metrics.jsonl", step, log)

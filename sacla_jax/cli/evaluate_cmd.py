@@ -30,7 +30,9 @@ def cmd_evaluate(args) -> int:
     opts = EvalSettings(points_per_axis=args.points, box=args.box, estimators=args.estimators,
                         checkpoint=args.checkpoint, num_samples=args.samples, seed=args.seed,
                         eq_radius=args.eq_radius, surface=not args.no_surface,
-                        surface_samples=args.surface_samples, surface_steps=args.surface_steps)
+                        surface_samples=args.surface_samples, surface_steps=args.surface_steps,
+                        stability=args.stability, horizon=args.horizon,
+                        certificate=args.certificate)
     result = evaluate_run(run, opts, out_dir=args.out, log=lambda *a: print(*a, file=sys.stderr))
     print(format_table(result))
     out = args.out or run

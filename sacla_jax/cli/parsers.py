@@ -125,6 +125,7 @@ def _evaluate(sub) -> None:
         epilog="examples:\n  sacla-jax evaluate runs/paper\n"
         "  sacla-jax evaluate runs/paper --points 101 --box 1.0 --estimators wm_mean,true --checkpoint 100000\n"
         "  sacla-jax evaluate runs/paper --eq-radius 1e-3 --out runs/paper/eval_eq1mm   # keeps RUN/roa.json\n"
+        "  sacla-jax evaluate runs/paper --stability      # + the true basin and the certified sublevel set\n"
         "  sacla-jax plot runs/paper --evaluation runs/paper/eval_eq1mm\n")
     p.add_argument("run", type=Path, nargs="?",
                    help="run directory, with checkpoints or only the export/ of `sacla-jax export` "
@@ -144,6 +145,13 @@ def _evaluate(sub) -> None:
     p.add_argument("--surface-samples", type=int, default=100, help="WM draws per step for Fig. 4")
     p.add_argument("--surface-steps", type=int, default=None, help="episode steps for Fig. 4 (default 100)")
     p.add_argument("--no-surface", action="store_true", help="skip the value-surface episode")
+    p.add_argument("--stability", action="store_true",
+                   help="also the true basin by closed-loop rollouts and the stability numbers (docs/stability.md; "
+                   "about 1.5 CPU-minutes a pendulum run)")
+    p.add_argument("--horizon", type=int, default=None, metavar="T",
+                   help="with --stability: rollout steps T (default the env's: pendulum 1000, fetch 50)")
+    p.add_argument("--no-certificate", dest="certificate", action="store_false",
+                   help="with --stability: skip the certified sublevel set (the rollouts only)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="write roa.json and roa_points.npz into DIR (created) instead of RUN, so an evaluation "
                    "with other settings leaves RUN's own in place (default RUN, whose earlier one it replaces)")

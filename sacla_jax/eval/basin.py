@@ -16,6 +16,7 @@ F is rolled out 2T steps, x_1 .. x_2T, and per point only running aggregates are
   last_outside   last t <= T with x_t outside the box (or not finite), -1 if none
   first_violation  first t <= T with a task violation, -1 if none
   max_v          max V_set(x_t) over t <= T (NaN once the path is not finite); v_start = V_set(x_0)
+  max_abs        (n, d) max |x_t| per axis over t <= T
   final_error    stability_error(x_T)
   finite         every x_t finite for t <= T; finite_2t the same up to 2T
 
@@ -60,6 +61,7 @@ class PathAggregates(NamedTuple):
     max_v: jax.Array  # float
     v: jax.Array  # V_set(x_t)
     error: jax.Array  # stability_error(x_t)
+    max_abs: jax.Array  # (n, d) max |x_t| per axis (the certificate's audit: D's free box)
 
 
 def _first(step_index, mask, t):
@@ -80,6 +82,7 @@ def _start_aggregates(x, v, error, violation, limit) -> PathAggregates:
         max_v=v,
         v=v,
         error=error,
+        max_abs=jnp.abs(x),
     )
 
 
@@ -97,6 +100,7 @@ def _advance(agg: PathAggregates, t, x, v, error, violation, limit) -> PathAggre
         max_v=jnp.maximum(agg.max_v, v),  # NaN propagates
         v=v,
         error=error,
+        max_abs=jnp.maximum(agg.max_abs, jnp.abs(x)),  # NaN propagates
     )
 
 
@@ -121,7 +125,7 @@ def basin_core(
     the tolerance box); task_violation(x), at_limit(x) -> (n,) bool.
     Returns {name: (n,) array}: bool converged, converged_2t, task, limit_contact, decrease,
     finite, finite_2t; int32 first_entry, last_outside, first_violation; float max_v,
-    v_start, final_error. Only the carry and the aggregates live through the scan.
+    v_start, final_error; max_abs (n, d). Only the carry and the aggregates live through the scan.
     """
     check_horizon(horizon, window)
     observe = (lambda c: c) if observe is None else observe
@@ -160,6 +164,7 @@ def basin_core(
         "max_v": at_t.max_v,
         "v_start": agg0.v,
         "final_error": at_t.error,
+        "max_abs": at_t.max_abs,
     }
 
 

@@ -1,7 +1,8 @@
 """The layout of an evaluation's two files, shared by `evaluate` and `merge`.
 
 roa.json holds the evaluation's settings, per run every scalar of every point set
-(roa_*, sublevel_*, level_*, with the set's suffix, e.g. roa_true_goalbox), and per method
+(roa_*, sublevel_*, level_*, with the set's suffix, e.g. roa_true_goalbox; stab_* of the
+stability evaluation, with the point subset's name), and per method
 their mean and std over seeds (summarize). roa_points.npz holds three kinds of arrays, told
 apart by name (npz_kind): points{_SET}, the test points of a point set, shared by every
 run; surface_*, the value-surface episode, one row per method (its first run, whose index is
@@ -14,7 +15,7 @@ import numpy as np
 
 POINTS_PREFIX = "points"
 SURFACE_PREFIX = "surface_"
-SCALAR_PREFIXES = ("roa_", "sublevel_", "level_")
+SCALAR_PREFIXES = ("roa_", "sublevel_", "level_", "stab_")
 STD_NOTE = "sample std over seeds (ddof=1); 0 when a method has one seed"
 # how the WM draws are keyed; `merge` refuses parts evaluated another way (the draws of
 # older roa.json files depended on a run's index in its program)

@@ -123,11 +123,14 @@ def latest_step(directory: Path) -> int | None:
         return mngr.latest_step()
 
 
-def restore_state(directory: Path, like, step: int | None = None, num_runs: int | None = None):
+def restore_state(directory: Path, like, step: int | None = None, num_runs: int | None = None,
+                  fill: dict | None = None):
     """Restore a checkpoint into the structure of `like` (a state or its eval_shape).
     With `num_runs`, the runs axis is read as stored (padded or not: checkpoints written
     before padding was stripped keep it), cut to `num_runs` and padded like `like` by
-    repeating the last run, which is exactly what a padding run computes."""
+    repeating the last run, which is exactly what a padding run computes. `fill` gives the
+    values of entries a checkpoint may lack ({key path: array}, e.g. per-run hyperparameters
+    a newer version adds, which the config determines); any other missing entry is an error."""
     directory = Path(directory)
     if not directory.is_dir():
         raise CheckpointError(f"no checkpoint folder at {directory}")
@@ -144,6 +147,8 @@ def restore_state(directory: Path, like, step: int | None = None, num_runs: int 
             for k, v in target.items() if np.size(v) > 0
         }
         meta = _read_metadata(mngr, step, directory)
+        filled = {k: v for k, v in (fill or {}).items() if k in stored_like and k not in meta}
+        stored_like = {k: v for k, v in stored_like.items() if k not in filled}
         stored_like = _stored_runs_shapes(meta, stored_like, num_runs)
         _check_metadata(meta, stored_like, directory / str(step))
         try:
@@ -152,12 +157,21 @@ def restore_state(directory: Path, like, step: int | None = None, num_runs: int 
             raise CheckpointError(f"checkpoint {directory / str(step)} is unreadable: {err}") from None
     # Host copies (numpy): independent of how orbax placed its arrays. Eager indexing of
     # orbax-restored jax arrays aborted inside XLA's CPU gather in the full test suite.
+    restored = {**restored, **{k: np.asarray(v) for k, v in filled.items()}}
     leaves = [
         _fit_runs(np.array(restored[k]), v.shape[0], num_runs) if _is_runs_leaf(k, num_runs) and k in restored
         else np.array(restored[k]) if k in restored else np.zeros(v.shape, v.dtype)
         for k, v in target.items()
     ]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves), step
+
+
+def hyperparams_fill(hp) -> dict:
+    """`restore_state`'s fill for a TrainState's per-run hyperparameters (`hp` as the state
+    holds them, runs axis first): a checkpoint of an older version without a field gets the
+    config's value, which is what the run trained with."""
+    return {f"{RUNS_PREFIX}.hp{jax.tree_util.keystr(path)}": np.asarray(leaf)
+            for path, leaf in jax.tree_util.tree_leaves_with_path(hp)}
 
 
 def _read_metadata(mngr, step, directory: Path) -> dict:

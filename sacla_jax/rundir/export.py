@@ -13,11 +13,11 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 import envs
-from sacla_jax.core.config import Config
+from sacla_jax.core.config import Config, run_hyperparams
 from sacla_jax.core.networks import deterministic_action
 from sacla_jax.core.trainer import make_train, run_keys
 from sacla_jax.core.update import make_networks
-from sacla_jax.rundir.checkpoint import CheckpointError, restore_state
+from sacla_jax.rundir.checkpoint import CheckpointError, hyperparams_fill, restore_state
 from sacla_jax.rundir.files import read_json, write_json_atomic
 from sacla_jax.rundir.layout import merged_note
 
@@ -38,7 +38,8 @@ def load_run_state(run_dir: Path, step: int | None = None):
     config = _run_config(run_dir)
     trainer = make_train(config)
     like = jax.eval_shape(lambda: trainer.init(run_keys(config)))
-    state, step = restore_state(run_dir / "checkpoints", like, step, num_runs=config.num_runs)
+    state, step = restore_state(run_dir / "checkpoints", like, step, num_runs=config.num_runs,
+                                fill=hyperparams_fill(run_hyperparams(config)))
     return config, trainer, state, step
 
 

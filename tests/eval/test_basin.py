@@ -64,6 +64,7 @@ def test_a_contraction_converges_with_the_hand_computed_entry_and_window():
     np.testing.assert_allclose(out["v_start"], np.sum(np.square(starts), -1), rtol=1e-6)
     np.testing.assert_allclose(out["max_v"], out["v_start"], rtol=1e-6)  # V only falls
     np.testing.assert_allclose(out["final_error"], np.max(np.abs(starts), -1) * 0.5**T / TOL, rtol=1e-5)
+    np.testing.assert_allclose(out["max_abs"], np.abs(starts), rtol=1e-6)  # |x_t| only shrinks
 
 
 def test_an_unstable_system_leaves_the_box_between_t_and_2t():
@@ -293,9 +294,12 @@ def test_batched_evaluation_equals_each_run_alone(tiny_params):
     num_runs = jax.tree_util.tree_leaves(params)[0].shape[0]
     assert set(batched) == {"converged", "converged_2t", "task", "limit_contact", "decrease", "finite",
                             "finite_2t", "first_entry", "last_outside", "first_violation", "max_v", "v_start",
-                            "final_error"}
+                            "final_error", "max_abs"}
     for key, value in batched.items():
-        assert value.shape == (num_runs, 7), key
+        assert value.shape[:2] == (num_runs, 7), key
+    assert batched["max_abs"].shape == (num_runs, 7, 4)
+    # every path starts at its point, so its largest |x| per axis is at least the start's
+    assert np.all(np.asarray(batched["max_abs"]) >= np.abs(np.asarray(points))[None] - 1e-6)
     assert batched["converged"].dtype == bool and batched["first_entry"].dtype == jnp.int32
     evaluate = basin.make_basin_evaluator(trainer.env, trainer.nets, points, **sizes)
     for run in range(num_runs):

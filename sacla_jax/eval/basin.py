@@ -17,6 +17,9 @@ F is rolled out 2T steps, x_1 .. x_2T, and per point only running aggregates are
   first_violation  first t <= T with a task violation, -1 if none
   max_v          max V_set(x_t) over t <= T (NaN once the path is not finite); v_start = V_set(x_0)
   max_abs        (n, d) max |x_t| per axis over t <= T
+  cost           sum over t <= T of stability_error(x_t)^2 (+inf if not finite): the oracle
+                 W(x_0) = 1 - exp(-a cost dt) falls along every path by construction, and
+                 its sublevel sets are those of cost
   final_error    stability_error(x_T)
   finite         every x_t finite for t <= T; finite_2t the same up to 2T
 
@@ -62,11 +65,17 @@ class PathAggregates(NamedTuple):
     v: jax.Array  # V_set(x_t)
     error: jax.Array  # stability_error(x_t)
     max_abs: jax.Array  # (n, d) max |x_t| per axis (the certificate's audit: D's free box)
+    cost: jax.Array  # sum over t of stability_error(x_t)^2 (the oracle W's order; inf once not finite)
 
 
 def _first(step_index, mask, t):
     """Record t where mask holds and nothing is recorded yet (-1)."""
     return jnp.where((step_index < 0) & mask, t, step_index)
+
+
+def _cost(error):
+    """One step's term of the oracle's cost: error^2, +inf where not finite."""
+    return jnp.where(jnp.isfinite(error), jnp.square(error), jnp.inf)
 
 
 def _start_aggregates(x, v, error, violation, limit) -> PathAggregates:
@@ -83,6 +92,7 @@ def _start_aggregates(x, v, error, violation, limit) -> PathAggregates:
         v=v,
         error=error,
         max_abs=jnp.abs(x),
+        cost=_cost(error),
     )
 
 
@@ -101,6 +111,7 @@ def _advance(agg: PathAggregates, t, x, v, error, violation, limit) -> PathAggre
         v=v,
         error=error,
         max_abs=jnp.maximum(agg.max_abs, jnp.abs(x)),  # NaN propagates
+        cost=agg.cost + _cost(error),
     )
 
 
@@ -125,7 +136,7 @@ def basin_core(
     the tolerance box); task_violation(x), at_limit(x) -> (n,) bool.
     Returns {name: (n,) array}: bool converged, converged_2t, task, limit_contact, decrease,
     finite, finite_2t; int32 first_entry, last_outside, first_violation; float max_v,
-    v_start, final_error; max_abs (n, d). Only the carry and the aggregates live through the scan.
+    v_start, final_error, cost; max_abs (n, d). Only the carry and the aggregates live through the scan.
     """
     check_horizon(horizon, window)
     observe = (lambda c: c) if observe is None else observe
@@ -165,6 +176,7 @@ def basin_core(
         "v_start": agg0.v,
         "final_error": at_t.error,
         "max_abs": at_t.max_abs,
+        "cost": at_t.cost,
     }
 
 

@@ -9,7 +9,10 @@ V_set decreasing at every step until the tolerance box; P_wm, P_true = the paper
 points whose one-step LV (WM samples, true step) is negative; S_grid = the share of points
 with V_set < c_grid, c_grid the lowest V_set among points whose one-step true LV is not
 negative (the grid-sampled sublevel estimate); S_cert = the share with V_set < c_cert, the
-certified level (eval/certificate.py).
+certified level (eval/certificate.py); S_W / B = the share of the basin inside the grid
+sublevel set of the oracle W (a Lyapunov function of the policy by construction, from the
+rollouts' path cost): how much any V could certify, so B - S_cert splits into the
+policy's fault and the learned V's.
 """
 
 from __future__ import annotations
@@ -34,6 +37,15 @@ def grid_sublevel_level(v, lie) -> float:
     return float(v[bad].min()) if bad.any() else float("inf")
 
 
+def oracle_sublevel_mask(basin: dict) -> np.ndarray:
+    """S_W's points: the oracle W (a function of the path cost, falling along every path)
+    below its grid level, the lowest cost among the points that do not converge."""
+    cost = np.asarray(basin["cost"], float)
+    converged = np.asarray(basin["converged"], bool)
+    level = cost[~converged].min() if (~converged).any() else np.inf
+    return converged & (cost < level)
+
+
 def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float | None = None) -> dict:
     """Scalars of ONE run: {stab_<name>_<subset>: value}, shares in %.
 
@@ -47,6 +59,7 @@ def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float |
     d = b & np.asarray(basin["decrease"], bool)
     out = {}
     c_grid = grid_sublevel_level(v, lies["true"]) if "true" in lies else None
+    oracle = oracle_sublevel_mask(basin) if "cost" in basin else None
     for name, mask in subsets.items():
         mask = np.asarray(mask, bool)
         row = {"n": int(mask.sum()), "basin": _share(b, mask), "decrease": _share(d, mask),
@@ -62,6 +75,8 @@ def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float |
             row[f"sign_{estimator}_recall"] = 100.0 * c["recall"]
         if c_grid is not None:
             row["grid_sublevel"] = _share(v < c_grid, mask)
+        if "cost" in basin:
+            row["oracle_of_basin"] = _share(oracle & b, b & mask) if np.any(b & mask) else float("nan")
         if cert_level is not None:
             certified = v < cert_level
             row["cert"] = _share(certified, mask)

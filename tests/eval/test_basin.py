@@ -65,6 +65,9 @@ def test_a_contraction_converges_with_the_hand_computed_entry_and_window():
     np.testing.assert_allclose(out["max_v"], out["v_start"], rtol=1e-6)  # V only falls
     np.testing.assert_allclose(out["final_error"], np.max(np.abs(starts), -1) * 0.5**T / TOL, rtol=1e-5)
     np.testing.assert_allclose(out["max_abs"], np.abs(starts), rtol=1e-6)  # |x_t| only shrinks
+    # cost = sum_{t<=T} (max|x_t| / TOL)^2 with x_t = x_0 0.5^t: a geometric series
+    want = (np.max(np.abs(starts), -1) / TOL) ** 2 * (1 - 0.25 ** (T + 1)) / (1 - 0.25)
+    np.testing.assert_allclose(out["cost"], want, rtol=1e-5)
 
 
 def test_an_unstable_system_leaves_the_box_between_t_and_2t():
@@ -294,7 +297,7 @@ def test_batched_evaluation_equals_each_run_alone(tiny_params):
     num_runs = jax.tree_util.tree_leaves(params)[0].shape[0]
     assert set(batched) == {"converged", "converged_2t", "task", "limit_contact", "decrease", "finite",
                             "finite_2t", "first_entry", "last_outside", "first_violation", "max_v", "v_start",
-                            "final_error", "max_abs"}
+                            "final_error", "max_abs", "cost"}
     for key, value in batched.items():
         assert value.shape[:2] == (num_runs, 7), key
     assert batched["max_abs"].shape == (num_runs, 7, 4)

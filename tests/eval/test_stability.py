@@ -47,3 +47,10 @@ def test_no_certificate_no_cert_keys_and_empty_subsets_are_nan():
                         {"all": np.ones(2, bool), "none": np.zeros(2, bool)})
     assert not any("cert" in k for k in out)
     assert np.isnan(out["stab_basin_none"])
+
+
+def test_oracle_share_is_the_basin_below_the_cheapest_failure():
+    basin = _basin([1, 1, 1, 0, 0])
+    basin["cost"] = np.array([1.0, 5.0, 9.0, 7.0, np.inf])  # cheapest non-converged: 7
+    out = run_stability(basin, np.zeros(5), {}, {"all": np.ones(5, bool)})
+    assert out["stab_oracle_of_basin_all"] == pytest.approx(100 * 2 / 3)  # costs 1 and 5 of 1, 5, 9

@@ -15,7 +15,7 @@ RUN ?=
 TRAIN_ARGS := $(if $(STEPS),--steps $(STEPS)) $(if $(SEEDS),--seeds $(SEEDS)) \
               $(if $(METHODS),--methods $(METHODS)) $(if $(OUT),--out $(OUT))
 
-.PHONY: install test test-slow lint bench train evaluate figures export paper wheels clean
+.PHONY: install test test-slow lint bench train evaluate figures export paper stability wheels clean
 
 install: $(STAMP)
 
@@ -57,6 +57,13 @@ export: $(STAMP)
 
 paper: $(STAMP)
 	$(PY) -m experiments.paper --env $(ENV) $(ARGS)
+
+# The stability report over run directories evaluated with `evaluate --stability`:
+# make stability RUNS="runs/a runs/b" REPORT=experiments/results/pendulum_stability.md
+RUNS ?= $(RUN)
+REPORT ?= stability.md
+stability: $(STAMP)
+	$(PY) -m experiments.stability $(RUNS) --out $(REPORT) --figures $(dir $(REPORT))figures_stability $(ARGS)
 
 # Wheels of the dependencies for a GPU host without network access that has its own JAX
 # (docs/devices.md): PYVER=3.12 by default, into .whl/.

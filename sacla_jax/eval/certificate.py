@@ -638,8 +638,8 @@ def _zero_reason(nlf: LyapunovNet, nlf_params, lo, hi, cert: C.Certificate) -> s
         return (f"abs form: V = |net| + eps >= eps attains its minimum eps on the surface {{net = 0}} ({where}), "
                 f"where V cannot decrease: no sublevel set above the minimum is certified (c_cert = 0 by "
                 f"construction; raw level {cert.level:.3g})")
-    return (f"the lowest failing cell's lower bound of V_set is {cert.level:.3g} <= 0, V_set's minimum: no "
-            f"sublevel set is certified")
+    return (f"the first failing cell reaches down to V_set's minimum 0 (its lower bound {cert.level:.3g}): "
+            f"no sublevel set is certified")
 
 
 def certify_run(env, nets, params, **kwargs) -> RunCertificate:

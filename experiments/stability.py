@@ -40,7 +40,8 @@ def load(run_dir: Path) -> tuple[list[dict], dict, dict]:
     certs = {(c["method"], c["seed"]): c for c in roa.get("certificates", [])}
     rows = []
     for row in roa["runs"]:
-        rows.append({**row, "label": f"{row['method']} [{form}]", "certificate": certs.get((row["method"], row["seed"]))})
+        cert = certs.get((row["method"], row["seed"]))
+        rows.append({**row, "label": f"{row['method']} [{form}]", "certificate": cert})
     with np.load(run_dir / "roa_points.npz") as npz:
         arrays = {k: npz[k] for k in npz.files}
     return rows, arrays, roa
@@ -139,10 +140,11 @@ def certificate_lines(rows: list[dict]) -> list[str]:
         lines.append(f"| {r['label']} | {r['seed']} | {c['c_cert']:.4g} | {c['hole_level']:.3g} | "
                      f"{'yes' if c['beyond_hole'] else 'no'} | {r.get('stab_cert_feasible', math.nan):.1f} | "
                      f"{c['counts']['evaluated']:,} | {c['timings']['total']:.0f} |")
-    reasons = sorted({r["certificate"]["zero_reason"].split(":")[0] for r in certified if r["certificate"]["zero_reason"]})
+    zero = [r["certificate"]["zero_reason"] for r in certified if r["certificate"]["zero_reason"]]
+    reasons = sorted({reason.split(":")[0] for reason in zero})
     if reasons:
         lines += ["", "Why a level is zero: " + "; ".join(
-            next(r["certificate"]["zero_reason"] for r in certified if r["certificate"]["zero_reason"].startswith(x))
+            next(reason for reason in zero if reason.startswith(x))
             for x in reasons)]
     assumptions = certified[0]["certificate"]["assumptions"]
     lines += ["", "Sound given: " + "; ".join(assumptions) + "."]

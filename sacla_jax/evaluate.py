@@ -57,6 +57,7 @@ class EvalSettings:
     stability: bool = False  # the true basin by rollouts and the stability numbers (docs/stability.md)
     horizon: int | None = None  # the basin rollouts' T (default the env's basin_horizon)
     certificate: bool = True  # with stability: certify each run's V_set sublevel set (eval/certificate.py)
+    cert_cells: int | None = None  # the certificate's refinement budget in cells (None: its default)
 
     def validate(self, run: Path) -> EvalSettings:
         """Check every value before anything is loaded; the message names the flag."""
@@ -74,6 +75,7 @@ class EvalSettings:
         _positive_int("--surface-samples", self.surface_samples)
         _positive_int("--surface-steps", self.surface_steps)
         _positive_int("--horizon", self.horizon)
+        _positive_int("--cert-cells", self.cert_cells)
         if self.checkpoint is not None:
             steps = checkpoint_steps(run)
             if self.checkpoint not in steps:
@@ -263,7 +265,7 @@ def _stability(run: _Loaded, rows, sets: dict, results: dict, opts: EvalSettings
     if certify:
         # the search is host-side numpy around batched MJX steps: runs in threads use more cores
         with ThreadPoolExecutor(_certificate_workers(len(rows))) as pool:
-            certs = list(pool.map(lambda r: _certify_one(run, r, ps.points, subsets, per_run[r], log),
+            certs = list(pool.map(lambda r: _certify_one(run, r, ps.points, subsets, per_run[r], opts.cert_cells, log),
                                   range(len(rows))))
     for r, row in enumerate(rows):
         one = per_run[r]
@@ -292,14 +294,15 @@ def _certificate_workers(num_runs: int) -> int:
 AUDIT_V_ROUNDING = 1e-6
 
 
-def _certify_one(run: _Loaded, r: int, points, subsets: dict, one: dict, log):
+def _certify_one(run: _Loaded, r: int, points, subsets: dict, one: dict, cells, log):
     """Run r's certificate and its audit against the rollouts `one` (basin_core's keys):
     every certified start must converge, keep V_set below max(c_cert, c_hole), and keep
     the state in D (the certificate's stated assumption on the free axes)."""
     params = jax.tree_util.tree_map(lambda a: a[r], run.params)
     label = f"{run.runs[r]['method']} seed {run.runs[r]['seed']}"
     log(f"certificate: {label}...")
-    cert = certificate.certify_run(run.env, run.nets, params, points=points, masks=subsets)
+    cert_settings = certificate.Settings() if cells is None else certificate.Settings(max_evaluations=cells)
+    cert = certificate.certify_run(run.env, run.nets, params, points=points, masks=subsets, settings=cert_settings)
     v0 = certificate.v_set_fn(run.env, run.nets, params)(points)
     max_v = np.asarray(one["max_v"], float)
     v_paths = np.stack([v0, max_v * (1 - AUDIT_V_ROUNDING)], 1)

@@ -32,7 +32,7 @@ def cmd_evaluate(args) -> int:
                         eq_radius=args.eq_radius, surface=not args.no_surface,
                         surface_samples=args.surface_samples, surface_steps=args.surface_steps,
                         stability=args.stability, horizon=args.horizon,
-                        certificate=args.certificate)
+                        certificate=args.certificate, cert_cells=args.cert_cells)
     result = evaluate_run(run, opts, out_dir=args.out, log=lambda *a: print(*a, file=sys.stderr))
     print(format_table(result))
     out = args.out or run

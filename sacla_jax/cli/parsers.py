@@ -152,6 +152,9 @@ def _evaluate(sub) -> None:
                    help="with --stability: rollout steps T (default the env's: pendulum 1000, fetch 50)")
     p.add_argument("--no-certificate", dest="certificate", action="store_false",
                    help="with --stability: skip the certified sublevel set (the rollouts only)")
+    p.add_argument("--cert-cells", type=int, default=None, metavar="N",
+                   help="the certificate's refinement budget in cells (default 600000; the level stays sound "
+                   "when it is spent, only lower)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="write roa.json and roa_points.npz into DIR (created) instead of RUN, so an evaluation "
                    "with other settings leaves RUN's own in place (default RUN, whose earlier one it replaces)")

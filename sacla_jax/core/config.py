@@ -182,6 +182,11 @@ class Config:
     # lower at 20k (9 seeds, docs/performance.md); slower on a CPU (0.91x).
     sac_dtype: str = _field("float32", "compute dtype of the actor and critics: float32 or bfloat16")
     max_devices: int = _field(0, "devices the runs are sharded over (0: all local devices)")
+    # Every block of runs_block runs is trained by the same single-device program (core/
+    # trainer.py, _blocked_chunk), so on a CPU a run's bits do not depend on the runs beside
+    # it or the device count (docs/reliability.md). 0 vmaps one program over all runs,
+    # SPMD over the devices: faster on a GPU, but a run's bits then depend on the layout.
+    runs_block: int = _field(-1, "runs per compiled block (0: one program over all runs; -1: 1 on a CPU, else 0)")
     # Hyperparameter grid, one program: ((field, (v1, v2, ...)), ...) over SWEEPABLE fields.
     # Runs = methods x every combination x seeds; a run's label carries its combination.
     sweep: tuple = _field((), "hyperparameter grid in one program, e.g. --sweep nlf_lr=1e-4,1e-3")
@@ -257,6 +262,7 @@ class Config:
         _int_at_least("cert_domain_batch", self.cert_domain_batch, 1)
         _int_at_least("cert_cex_batch", self.cert_cex_batch, 1)
         _int_at_least("max_devices", self.max_devices, 0)
+        _int_at_least("runs_block", self.runs_block, -1)
         for name in ("log_every", "checkpoint_every", "eval_every"):
             _int_at_least(name, getattr(self, name), 1)
         if self.total_steps <= self.learning_starts:

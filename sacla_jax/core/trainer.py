@@ -1,8 +1,10 @@
-"""make_train(config) -> Trainer: all runs (methods x seeds) in one vmapped lax.scan.
+"""make_train(config) -> Trainer: all runs (methods x seeds) in a vmapped lax.scan.
 
 The scan body is: one environment step of every run, buffer insert, one gradient step.
 The global step counter is shared by the runs (they move in lockstep). Python runs only
-between chunks, for progress, metrics and checkpoints.
+between chunks, for progress, metrics and checkpoints. With config.runs_block >= 1 (the
+CPU default) the scan is compiled for one block of runs and run once per block
+(_blocked_chunk); with 0, one program vmaps over all runs, SPMD over the mesh.
 """
 
 from __future__ import annotations
@@ -18,7 +20,16 @@ import envs
 from envs.wrappers import AutoReset
 from sacla_jax.core.buffer import Buffer, Transition, buffer_add, buffer_init, buffer_sample
 from sacla_jax.core.config import Config, ConfigError, RunHyperparams, run_hyperparams
-from sacla_jax.core.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
+from sacla_jax.core.sharding import (
+    device_blocks,
+    join_blocks,
+    local_devices,
+    pad_runs,
+    padded_runs,
+    replicated,
+    runs_mesh,
+    runs_sharding,
+)
 from sacla_jax.core.update import (
     METRIC_NAMES,
     CertTerms,
@@ -80,13 +91,24 @@ class Trainer(NamedTuple):
     env: object
     nets: object
     mesh: object  # 1-D "runs" mesh the state is sharded over
-    num_padded: int  # runs actually computed (>= config.num_runs, a multiple of the mesh)
+    num_padded: int  # runs actually computed (>= config.num_runs, whole blocks on every device)
     init: object  # (key) -> TrainState
-    run_chunk: object  # jit (TrainState, num_steps static) -> (TrainState, metrics[T, R])
+    # (TrainState, num_steps static) -> (TrainState, metrics[T, R]), the input consumed;
+    # run_chunk.lower(state, num_steps) lowers the program (of one block, with runs_block)
+    run_chunk: object
     update: object  # the single-run gradient step, for tests and benchmarks
     # the XLA options run_chunk is compiled with (settings.scan_compiler_options), as
     # (name, value) pairs: a Trainer stays hashable (run._make_eval caches on it)
     compiler_options: tuple
+    runs_block: int = 0  # config.runs_block resolved (resolved_runs_block)
+
+
+def resolved_runs_block(config: Config, backend: str | None = None) -> int:
+    """config.runs_block with auto (-1) resolved: blocks of 1 run on the CPU, where the
+    vmap over runs gains little (docs/performance.md), one vmap over all runs elsewhere."""
+    if config.runs_block >= 0:
+        return config.runs_block
+    return 1 if (backend or jax.default_backend()) == "cpu" else 0
 
 
 def run_keys(config: Config, key: jax.Array | None = None) -> jax.Array:
@@ -166,7 +188,7 @@ def cert_terms(config: Config, env) -> CertTerms | None:
     return CertTerms(raw.sample_certificate_states, lo, hi, true_step)
 
 
-def _make_init(config: Config, env, nets, mesh, num_padded: int):
+def _make_init(config: Config, env, nets, mesh, num_padded: int, block: int = 0):
     """(init(keys, hp=None) -> TrainState placed on the mesh, state_shardings(shape))."""
     obs_size, action_size = env.observation_size, env.action_size
     capacity = config.buffer_capacity
@@ -190,9 +212,16 @@ def _make_init(config: Config, env, nets, mesh, num_padded: int):
             step=replicated(mesh),
         )
 
+    init_block = jax.jit(jax.vmap(init_run))
+
     def init_sharded(keys: jax.Array, hp: RunHyperparams | None = None) -> TrainState:
         hp = run_hyperparams(config) if hp is None else hp
         keys, hp = pad_runs((keys, hp), num_padded)
+        if block >= 1 and not isinstance(keys, jax.core.Tracer):  # (under eval_shape: the same shapes below)
+            # every block built by one program, as run_chunk trains it
+            blocks = device_blocks(jax.device_put((keys, hp), runs_sharding(mesh)), mesh, block)
+            runs = join_blocks([[init_block(*b) for b in device] for device in blocks], mesh)
+            return TrainState(runs, jax.device_put(jnp.zeros((), jnp.int32), replicated(mesh)))
         shardings = state_shardings(jax.eval_shape(init, keys, hp))
         # Built by jit with the chunk's shardings: every leaf gets its own buffer (the
         # chunk donates its input) and the same placement as the chunk's outputs, so the
@@ -202,16 +231,22 @@ def _make_init(config: Config, env, nets, mesh, num_padded: int):
     return init_sharded, state_shardings
 
 
-def _jit_chunk(run_step, chunk_shardings, compiler_options: tuple):
-    """run_chunk(state, num_steps) -> (state, metrics [T, R]): the scanned, vmapped steps,
-    jitted with the state donated and laid out over the mesh."""
+def _scan_steps(run_step, state: TrainState, num_steps: int):
+    """num_steps steps of every run of `state` (vmapped), scanned: (state, metrics [T, R])."""
 
     def scan_body(state: TrainState, _):
         runs, metrics = jax.vmap(run_step, in_axes=(0, None))(state.runs, state.step)
         return TrainState(runs, state.step + 1), metrics
 
+    return jax.lax.scan(scan_body, state, None, length=num_steps)
+
+
+def _jit_chunk(run_step, chunk_shardings, compiler_options: tuple):
+    """run_chunk(state, num_steps) -> (state, metrics [T, R]): the scanned, vmapped steps,
+    jitted with the state donated and laid out over the mesh."""
+
     def run_chunk(state: TrainState, num_steps: int):
-        return jax.lax.scan(scan_body, state, None, length=num_steps)
+        return _scan_steps(run_step, state, num_steps)
 
     return jax.jit(
         run_chunk,
@@ -223,17 +258,69 @@ def _jit_chunk(run_step, chunk_shardings, compiler_options: tuple):
     )
 
 
+def _jit_block_chunk(run_step, compiler_options: tuple):
+    """block_chunk(runs, step, num_steps) -> (runs, metrics [T, block]): the scanned,
+    vmapped steps of one block of runs on one device, the block donated."""
+
+    def run_chunk(runs: RunState, step, num_steps: int):  # named as the unblocked one (logs, profiles)
+        final, metrics = _scan_steps(run_step, TrainState(runs, step), num_steps)
+        return final.runs, metrics
+
+    return jax.jit(run_chunk, static_argnums=2, donate_argnums=0, compiler_options=dict(compiler_options))
+
+
+def _blocked_chunk(block_chunk, mesh, block: int):
+    """run_chunk(state, num_steps) -> (state, metrics [T, R]) for config.runs_block >= 1.
+
+    Each device's runs are cut into blocks of `block` runs, and every block is trained by
+    the same single-device program (block_chunk), one call per block (dispatched
+    asynchronously, so the devices run side by side). A run thus meets the same compiled
+    code whatever the number of runs and devices. With one program vmapped over all runs,
+    a run gets other bits for other run or device counts: XLA's CPU backend picks kernels
+    by shape (YNNPACK reductions for a vmapped axis of 4 or more, other dots for a
+    squeezed axis of 1, vectorised transcendentals with scalar tails), and a program's
+    fusions (an FMA contracted inside one) differ between programs of other shapes and
+    between the SPMD-partitioned program and the plain one. The input state is consumed."""
+
+    def run_chunk(state: TrainState, num_steps: int):
+        blocks = device_blocks(state.runs, mesh, block)
+        steps = {shard.device: shard.data for shard in state.step.addressable_shards}
+        if any(len(device) > 1 for device in blocks):  # the blocks are copies: free the input
+            for leaf in jax.tree_util.tree_leaves(state.runs):
+                leaf.delete()
+        out = [[block_chunk(b, steps[d], num_steps) for b in device]
+               for d, device in zip(local_devices(mesh), blocks, strict=True)]
+        runs = join_blocks([[o[0] for o in device] for device in out], mesh, 0)
+        metrics = join_blocks([[o[1] for o in device] for device in out], mesh, 1)
+        return TrainState(runs, state.step + num_steps), metrics
+
+    def lower(state: TrainState, num_steps: int):
+        """block_chunk lowered for one block on the first device (state may be shapes)."""
+        device = jax.sharding.SingleDeviceSharding(mesh.devices.flat[0])
+        like = lambda x: jax.ShapeDtypeStruct((block, *x.shape[1:]), x.dtype, sharding=device)
+        step = jax.ShapeDtypeStruct((), jnp.int32, sharding=device)
+        return block_chunk.lower(jax.tree_util.tree_map(like, state.runs), step, num_steps)
+
+    run_chunk.lower = lower
+    return run_chunk
+
+
 def _make_train(config: Config, env) -> Trainer:
     env = AutoReset(env if env is not None else envs.make(config.env))
     nets = make_networks(config, env.observation_size, env.action_size)
     update = make_update(nets, config, jax.vmap(env.unwrapped.equilibrium), env.action_size, cert_terms(config, env))
     mesh = runs_mesh(config.num_runs, config.max_devices)
-    num_padded = padded_runs(config.num_runs, mesh)
-    init_sharded, state_shardings = _make_init(config, env, nets, mesh, num_padded)
-    compiler_options = tuple(scan_compiler_options(num_padded // mesh.size, jax.default_backend()).items())
-    state_shape = jax.eval_shape(init_sharded, run_keys(config))
-    chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
+    block = resolved_runs_block(config)
+    num_padded = padded_runs(config.num_runs, mesh, block)
+    init_sharded, state_shardings = _make_init(config, env, nets, mesh, num_padded, block)
+    compiler_options = tuple(scan_compiler_options(block or num_padded // mesh.size, jax.default_backend()).items())
     run_step = make_run_step(config, env, nets, update)
+    if block >= 1:
+        run_chunk = _blocked_chunk(_jit_block_chunk(run_step, compiler_options), mesh, block)
+    else:
+        state_shape = jax.eval_shape(init_sharded, run_keys(config))
+        chunk_shardings = (state_shardings(state_shape), NamedSharding(mesh, PartitionSpec(None, "runs")))
+        run_chunk = _jit_chunk(run_step, chunk_shardings, compiler_options)
     return Trainer(
         config=config,
         env=env,
@@ -241,9 +328,10 @@ def _make_train(config: Config, env) -> Trainer:
         mesh=mesh,
         num_padded=num_padded,
         init=init_sharded,
-        run_chunk=_jit_chunk(run_step, chunk_shardings, compiler_options),
+        run_chunk=run_chunk,
         update=update,
         compiler_options=compiler_options,
+        runs_block=block,
     )
 
 

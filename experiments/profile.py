@@ -154,13 +154,14 @@ def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: st
     config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
-    compiled = trainer.run_chunk.lower(state, steps).compile()
+    compiled = trainer.run_chunk.lower(state, steps).compile()  # of one block with runs_block (the CPU's)
+    run = (lambda s: trainer.run_chunk(s, steps)) if trainer.runs_block else compiled
     for _ in range(2):
-        state, _ = compiled(state)
+        state, _ = run(state)
     jax.block_until_ready(state)
     with jax.profiler.trace(log_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()
-        state, _ = compiled(state)
+        state, _ = run(state)
         jax.block_until_ready(state)
         wall = time.perf_counter() - t0
     return wall, compiled.as_text()

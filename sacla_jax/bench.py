@@ -58,16 +58,16 @@ def peak_memory_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def program_memory_bytes(compiled) -> int:
+def program_memory_bytes(compiled, copies: int = 1) -> int:
     """Device memory one device needs for a compiled program (XLA's memory analysis:
-    arguments + outputs - donated aliases + temporaries). Unlike the process peak, it
-    belongs to this program alone: on a GPU the peak also holds the matmul-peak probe and
-    every earlier row."""
+    arguments + outputs - donated aliases + temporaries), run on `copies` blocks of runs
+    held at once (config runs_block). Unlike the process peak, it belongs to this program
+    alone: on a GPU the peak also holds the matmul-peak probe and every earlier row."""
     stats = compiled.memory_analysis()
     if stats is None:
         return 0
     planned = stats.argument_size_in_bytes + stats.output_size_in_bytes - stats.alias_size_in_bytes
-    return int(max(getattr(stats, "peak_memory_in_bytes", 0) or 0, planned + stats.temp_size_in_bytes))
+    return int(max(getattr(stats, "peak_memory_in_bytes", 0) or 0, copies * planned + stats.temp_size_in_bytes))
 
 
 def bench_env(name: str, batch_sizes=(1, 16, 64, 256), steps: int = 200) -> list[dict]:
@@ -107,7 +107,8 @@ def update_flops(trainer, state) -> float:
     return float(cost.get("flops", 0.0))
 
 
-def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0, sac_dtype: str = "float32"):
+def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0, sac_dtype: str = "float32",
+                 runs_block: int = -1):
     """The config of one bench row: the paper's four methods when num_runs is a multiple of
     4, else SACLA(0.5) seeds. The replay buffer has the capacity of a full-length run of the
     env's preset (capacity 0), as in training: XLA's handling of the buffer arrays costs
@@ -117,7 +118,8 @@ def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: in
     full = preset(name)
     capacity = capacity or full.buffer_capacity
     steps = max(full.total_steps, capacity, chunk * (chunks + 2))
-    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity, sac_dtype=sac_dtype)
+    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity, sac_dtype=sac_dtype,
+                  runs_block=runs_block)
 
 
 def chunk_spread(times) -> float:
@@ -131,14 +133,18 @@ SPREAD_WARN = 0.5  # above this the bench says to repeat the row (quiet 2-core C
 
 
 def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0,
-                   sac_dtype: str = "float32") -> dict:
+                   sac_dtype: str = "float32", runs_block: int = -1) -> dict:
     """One row: full training-step throughput of `num_runs` runs (see bench_config)."""
-    config = bench_config(name, num_runs, chunk, chunks, capacity, sac_dtype)
+    config = bench_config(name, num_runs, chunk, chunks, capacity, sac_dtype, runs_block)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     t0 = time.perf_counter()
-    compiled = trainer.run_chunk.lower(state, chunk).compile()
+    compiled = trainer.run_chunk.lower(state, chunk).compile()  # of one block with runs_block
     compile_s = time.perf_counter() - t0
+    blocks = 1
+    if trainer.runs_block:  # one program per block: the other devices compile it in the untimed chunk
+        blocks = trainer.num_padded // trainer.mesh.devices.size // trainer.runs_block
+        memory, compiled = compiled, lambda s: trainer.run_chunk(s, chunk)
     flops_per_run_step = update_flops(trainer, state)
     # One untimed chunk first: past learning_starts, every timed step has its gradient step.
     # Waited for: dispatch is asynchronous, and the first timed chunk would otherwise carry
@@ -165,11 +171,12 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "gflop_per_run_step": flops_per_run_step / 1e9,
         "floor_run_steps_per_s": floor_rate,
         "fraction_of_floor": rate / floor_rate if flops_per_run_step else float("nan"),
-        "program_memory_mb": program_memory_bytes(compiled) / 2**20,
+        "program_memory_mb": program_memory_bytes(memory if trainer.runs_block else compiled, blocks) / 2**20,
         "peak_memory_mb": peak_memory_bytes() / 2**20,
         "buffer_capacity": config.buffer_capacity,
         "sac_dtype": sac_dtype,
         "compiler_options": dict(trainer.compiler_options),
+        "runs_block": trainer.runs_block,
     }
 
 
@@ -213,6 +220,11 @@ def _parser() -> argparse.ArgumentParser:
         "--sac-dtype", default="float32", choices=SAC_DTYPES,
         help="compute dtype of the actor and critics (config sac_dtype; bfloat16 changes the numerics)",
     )
+    parser.add_argument(
+        "--runs-block", type=int, default=-1,
+        help="config runs_block: runs per compiled block (0: one program over all runs; -1, the default: "
+             "1 on a CPU, else 0)",
+    )
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     return parser
 
@@ -230,14 +242,16 @@ def _env_rows(names: list[str], batches: tuple[int, ...]) -> list[dict]:
 
 def _train_rows(names: list[str], args, peak: float) -> list[dict]:
     """The whole training step, per env and run count: printed as a table, returned as rows."""
-    print("\n| env | runs | devices | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
-          "| step MB | peak MB | buffer | spread |\n| --- " + "| ---: " * 12 + "|")
+    print("\n| env | runs | devices | block | run-steps/s | per run | compile s | GFLOP/step | floor | of floor "
+          "| step MB | peak MB | buffer | spread |\n| --- " + "| ---: " * 13 + "|")
     rows = []
     for name in names:
         for num_runs in args.runs:
-            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype)
+            row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype,
+                                 args.runs_block)
             rows.append(row)
-            print(f"| {name} | {num_runs} | {row['devices']} | {row['run_steps_per_s']:,.0f} | "
+            print(f"| {name} | {num_runs} | {row['devices']} | {row['runs_block'] or 'all'} | "
+                  f"{row['run_steps_per_s']:,.0f} | "
                   f"{row['per_run_steps_per_s']:,.0f} | {row['compile_s']:.1f} | "
                   f"{row['gflop_per_run_step']:.3f} | {row['floor_run_steps_per_s']:,.0f} | "
                   f"{row['fraction_of_floor']:.0%} | {row['program_memory_mb']:,.0f} | "

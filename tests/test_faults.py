@@ -1,7 +1,8 @@
 """Faults with real processes (slow: `make test-slow`): SIGKILL at a random moment leaves
 the last checkpoint intact and --resume finishes with the same metrics as an uninterrupted
 run; SIGINT and SIGTERM checkpoint and exit with status 130; sharding over 4 host devices (6 runs, padded
-to 8) changes nothing."""
+to 8) changes nothing; at full size, a run gets the same bits in one program or two merged, on 1, 2 or 4
+devices."""
 
 import json
 import os
@@ -121,6 +122,58 @@ def test_sharded_over_4_devices_equals_one_device(tmp_path):
         if key not in ("devices", "padded"):
             assert results[1][key].shape[0] == 6
             np.testing.assert_allclose(results[1][key], results[4][key], rtol=1e-5, atol=1e-5)
+
+
+def _train_full_size(out: Path, methods: str, devices: int) -> dict:
+    """Pendulum at the default (full-size) networks, 1500 steps, on `devices` host devices
+    and 4 CPU threads whatever the device count (PJRT_NPROC; see the test below): its
+    metrics.jsonl as {(step, run): row}."""
+    env = {**os.environ, "PJRT_NPROC": "4", "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    done = subprocess.run(
+        [sys.executable, "-m", "sacla_jax", "train", "--env", "pendulum", "--methods", methods, "--seeds", "2",
+         "--steps", "1500", "--set", "log_every=500", "--no-progress", "--out", str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=1800,
+    )
+    assert done.returncode == 0 and f"on {devices} cpu device(s)" in done.stdout, done.stdout + done.stderr
+    return _metrics_rows(out)
+
+
+def _metrics_rows(out: Path) -> dict:
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return {(r["step"], r["run"]): r for r in rows}
+
+
+def _assert_same_bits(got: dict, want: dict, what: str) -> None:
+    assert got.keys() == want.keys(), what
+    differ = []
+    for key, row in want.items():
+        for name, value in row.items():
+            other = got[key][name]
+            if other != value and not (value != value and other != other):  # NaN equals NaN here
+                differ.append(f"{name} at (step, run) {key}: {other} vs {value}")
+    assert not differ, f"{what}: {len(differ)} values differ, e.g. " + "; ".join(differ[:4])
+
+
+@pytest.mark.slow
+def test_full_size_runs_get_the_same_bits_in_any_layout(tmp_path):
+    """What docs/reliability.md ("What a run depends on") claims on a CPU, at the default
+    networks: 4 runs trained as one program on 1 device, on 4 devices, and as two programs
+    (sac on 1 device, sacla:0.5 on 2) merged give the same metrics.jsonl, bit for bit (the
+    CPU default runs_block 1). With --set runs_block=0 (one program over all runs) it fails
+    at the first check: 143 of the 228 values differ, the losses from step 500 on, a run's
+    episode return 85 against 11 at step 1500. The thread count is pinned because the
+    threaded contraction of some dots depends on it (4 forced devices on a 2-core machine
+    would otherwise bring 4 threads against 2)."""
+    one = _train_full_size(tmp_path / "one", "sac,sacla:0.5", devices=1)
+    _assert_same_bits(_train_full_size(tmp_path / "four", "sac,sacla:0.5", devices=4), one, "4 devices vs 1")
+    _train_full_size(tmp_path / "sac", "sac", devices=1)
+    _train_full_size(tmp_path / "sacla", "sacla:0.5", devices=2)
+    merged = subprocess.run(
+        [sys.executable, "-m", "sacla_jax", "merge", str(tmp_path / "merged"), str(tmp_path / "sac"),
+         str(tmp_path / "sacla")], cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    assert merged.returncode == 0, merged.stdout + merged.stderr
+    _assert_same_bits(_metrics_rows(tmp_path / "merged"), one, "two programs (1 and 2 devices) merged vs one")
 
 
 @pytest.mark.slow

@@ -100,8 +100,14 @@ the seeds), runs.json, metrics.jsonl, roa.json and roa_points.npz with every run
 index in that grid (method means re-summarized over the seeds; each method's value surface
 from its first run), summary.json (wall times summed; only when every input has one);
 merged_from.json records the inputs. Checkpoints are NOT merged (too large): evaluate,
-resume or export the inputs. What a merged grid is, against one program's:
-docs/run-directory.md, "Joining run directories".
+resume or export the inputs.
+
+Every run is exactly as its part trained it. On a CPU with the default runs_block (1) and
+the same CPU thread count (one machine, one device per core), that is bit for bit what one
+program would train, however the grid was split and on however many devices. Parts from
+accelerators (runs_block 0 there), other machines or another runs_block are the same seeds
+under other rounding: statistically equivalent runs, not the same numbers
+(docs/reliability.md, "What a run depends on").
 """
 
 

@@ -2,9 +2,11 @@
 
 The paper's grid is split by method or by seed over several device calls (one call may run
 10 minutes) or sessions, and sweeps are trained on different machines. A run's PRNG key
-depends only on its seed (trainer.run_keys), so the parts hold the very runs one program
-would have trained; joining their small result files gives a run directory that `sacla-jax
-plot` and `python -m experiments.paper --report-only` read exactly as one. Only `methods`,
+depends only on its seed (trainer.run_keys), so the parts hold the runs of the seeds one
+program would have trained (bit for bit on a CPU with the default runs_block; elsewhere
+under other rounding: docs/reliability.md); joining their small result files gives a run
+directory that `sacla-jax plot` and `python -m experiments.paper --report-only` read
+exactly as one. Only `methods`,
 `seeds` and `seed_offset` may differ between the parts, and together they must make a full
 grid: every method (in the order the parts first name them) with every seed of one
 contiguous range, each run in exactly one part. The merged config.json is that grid and

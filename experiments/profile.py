@@ -10,7 +10,17 @@ STAGES: acting, the env step with each Fetch physics stage, the buffer, each upd
 the top kernels by total time, each with the
 shape and the JAX operation of its HLO instruction (a fusion kernel carries its
 instruction's name), read from the compiled program; `--hlo FILE` also writes that
-program's text. On the CPU the trace holds no per-kernel device events, and it says so.
+program's text.
+
+On the CPU the program runs with `--xla_cpu_enable_xprof_traceme=true` (added to XLA_FLAGS),
+so the trace has one host event per executed HLO op (thunk). Their times are made
+exclusive (a loop's or a call's own time is what its body's ops leave), the ops are sorted
+into kinds (HLO_KINDS: matmul, elementwise and reduce fusions, data movement, control,
+other) and the table adds the time per thread and the wall time the ops do not cover
+(the thunk executor's dispatch between ops, and idle waits): wall, untraced, minus the
+op time of the busiest thread.
+
+  python -m experiments.profile --runs 1 --steps 50         # on a CPU-only machine
 """
 
 from __future__ import annotations
@@ -31,6 +41,7 @@ import sacla_jax
 from sacla_jax.bench import bench_config
 from sacla_jax.core.trainer import make_train, run_keys
 
+TRACEME_FLAG = "--xla_cpu_enable_xprof_traceme"
 MATMUL_MARKS = ("gemm", "cublas", "cutlass", "xmma", "triton_gemm", "dot")
 COPY_MARKS = ("memcpy", "memset", "copy")
 
@@ -69,18 +80,31 @@ def device_kernels(events: list[dict]) -> list[tuple[str, float]]:
 HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = (\([^=]*?\)|\S+?)(?:\{[^}]*\})? [\w-]+\(")
 HLO_OP_NAME = re.compile(r'op_name="([^"]*)"')
 HLO_LAYOUT = re.compile(r"\{[^}]*\}")
+HLO_HEADER = re.compile(r"^(?:ENTRY )?%?([\w.-]+) \(.*\{$")
+HLO_OPCODE = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = .*? ([a-z][\w-]*)\((.*)$")
+HLO_CALLS = re.compile(r"\bcalls=%?([\w.-]+)")
 
 
 def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str]]:
     """Instruction name -> (result shape, JAX op_name metadata) of an HLO module's text.
     Every name is also keyed with its dots as underscores, the way the GPU trace names a
-    fusion's kernel (instruction loop_select_fusion.4 runs as kernel loop_select_fusion_4)."""
-    out = {}
+    fusion's kernel (instruction loop_select_fusion.4 runs as kernel loop_select_fusion_4).
+    A fusion without op_name metadata (XLA:CPU's XNNPACK fusions) takes the first op_name in
+    its fused computation."""
+    out, first_op_name, computation = {}, {}, None
+    for line in hlo_text.splitlines():
+        header = HLO_HEADER.match(line)
+        if header:
+            computation = header.group(1)
+        op_name = HLO_OP_NAME.search(line)
+        if op_name and computation:
+            first_op_name.setdefault(computation, op_name.group(1))
     for line in hlo_text.splitlines():
         match = HLO_INSTRUCTION.match(line)
         if match:
-            op_name = HLO_OP_NAME.search(line)
-            entry = (HLO_LAYOUT.sub("", match.group(2)), op_name.group(1) if op_name else "")
+            op_name, calls = HLO_OP_NAME.search(line), HLO_CALLS.search(line)
+            name = op_name.group(1) if op_name else first_op_name.get(calls.group(1), "") if calls else ""
+            entry = (HLO_LAYOUT.sub("", match.group(2)), name)
             out[match.group(1)] = entry
             out.setdefault(match.group(1).replace(".", "_"), entry)
     return out
@@ -147,10 +171,98 @@ def kernel_table(kernels: list[tuple[str, float]], steps: int, top: int, hlo: di
     }
 
 
-def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: str = "float32") -> tuple[float, str]:
+# XLA:CPU thunk kinds, by the opcodes of a thunk's HLO instruction (or fused computation).
+MATMUL_OPS = {"dot", "convolution"}
+DATA_OPS = {"copy", "dynamic-update-slice", "dynamic-slice", "gather", "scatter", "slice", "concatenate",
+            "transpose", "pad", "reverse", "copy-start", "copy-done"}
+CONTROL_OPS = {"while", "conditional", "call"}
+SHAPE_OPS = {"parameter", "constant", "bitcast", "broadcast", "reshape", "iota", "tuple", "get-tuple-element"}
+HLO_KINDS = ("matmul", "elementwise fusion", "reduce", "data movement", "control", "other")
+
+
+def hlo_kinds(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> one of HLO_KINDS. A fusion is a matmul if it holds a dot (XLA:CPU
+    runs such fusions, and custom calls, through its dot or XNNPACK kernels), a reduce if it
+    holds a reduce, data movement if it holds only copies, slices, gathers, scatters and
+    updates (and shape ops), else an elementwise fusion."""
+    opcodes, computation, entries = collections.defaultdict(set), None, []
+    for line in hlo_text.splitlines():
+        header = HLO_HEADER.match(line)
+        if header:
+            computation = header.group(1)
+            continue
+        match = HLO_OPCODE.match(line)
+        if match and computation:
+            opcodes[computation].add(match.group(2))
+            calls = HLO_CALLS.search(match.group(3))
+            entries.append((match.group(1), match.group(2), calls.group(1) if calls else ""))
+
+    def kind(opcode: str, inner: set[str]) -> str:
+        if opcode in MATMUL_OPS or inner & MATMUL_OPS or opcode == "custom-call":
+            return "matmul"
+        if opcode in CONTROL_OPS:
+            return "control"
+        if opcode == "reduce" or "reduce" in inner:
+            return "reduce"
+        if opcode in DATA_OPS or (opcode == "fusion" and inner & DATA_OPS and not inner - DATA_OPS - SHAPE_OPS):
+            return "data movement"
+        if opcode == "fusion" or opcode not in ("rng-bit-generator", "sort", "custom-call"):
+            return "elementwise fusion"
+        return "other"
+
+    out = {}
+    for name, opcode, calls in entries:
+        inner = set(opcodes.get(calls, ())) if opcode == "fusion" else set()
+        out[name] = kind(opcode, inner)
+    return out
+
+
+def host_ops(events: list[dict]) -> list[tuple[str, int, float]]:
+    """(HLO op, thread, exclusive microseconds) of every XLA:CPU thunk event of the trace
+    (those with an hlo_op argument); an event's own time excludes the events nested in it
+    on its thread (a while loop's thunk holds its body's)."""
+    by_thread = collections.defaultdict(list)
+    for e in events:
+        if e.get("ph") == "X" and "hlo_op" in (e.get("args") or {}):
+            by_thread[e["tid"]].append(e)
+    out = []
+    for tid, evs in by_thread.items():
+        evs.sort(key=lambda e: (e["ts"], -e["dur"]))
+        own, stack = [float(e["dur"]) for e in evs], []
+        for i, e in enumerate(evs):
+            while stack and evs[stack[-1]]["ts"] + evs[stack[-1]]["dur"] <= e["ts"]:
+                stack.pop()
+            if stack:
+                own[stack[-1]] -= float(e["dur"])
+            stack.append(i)
+        out += [(str(e["args"]["hlo_op"]), tid, max(t, 0.0)) for e, t in zip(evs, own, strict=True)]
+    return out
+
+
+def cpu_table(ops: list[tuple[str, int, float]], steps: int, wall_us_per_step: float, kinds: dict) -> dict:
+    """Per-step time of the CPU ops by kind and by thread, and the wall time (untraced) the
+    busiest thread's ops leave: dispatch between ops and waits."""
+    by_kind, count, by_thread = collections.Counter(), collections.Counter(), collections.Counter()
+    for name, tid, dur in ops:
+        kind = kinds.get(name, "other")
+        by_kind[kind] += dur / steps
+        count[kind] += 1 / steps
+        by_thread[tid] += dur / steps
+    busiest = max(by_thread.values(), default=0.0)
+    return {
+        "op_us_per_step": sum(by_kind.values()),
+        "ops_per_step": sum(count.values()),
+        "by_kind": [(k, by_kind[k], count[k]) for k in HLO_KINDS if count[k]],
+        "thread_us_per_step": sorted(by_thread.values(), reverse=True),
+        "outside_ops_us_per_step": wall_us_per_step - busiest,
+    }
+
+
+def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: str = "float32",
+                timing: dict | None = None) -> tuple[float, str]:
     """Compile a chunk of `steps` scanned training steps, run it twice untimed (past
-    learning_starts), then once under the profiler; returns the traced wall time and the
-    compiled program's HLO text."""
+    learning_starts) and once timed, then once under the profiler; returns the traced wall
+    time and the compiled program's HLO text (`timing["untraced"]` gets the timed run's)."""
     config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
@@ -158,6 +270,11 @@ def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: st
     for _ in range(2):
         state, _ = compiled(state)
     jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    state, _ = compiled(state)
+    jax.block_until_ready(state)
+    if timing is not None:
+        timing["untraced"] = time.perf_counter() - t0
     with jax.profiler.trace(log_dir, create_perfetto_trace=True):
         t0 = time.perf_counter()
         state, _ = compiled(state)
@@ -178,10 +295,13 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--hlo", default=None, help="also write the compiled program's HLO text to this file")
     args = parser.parse_args(argv)
+    if TRACEME_FLAG not in os.environ.get("XLA_FLAGS", ""):  # per-op events on the CPU
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TRACEME_FLAG}=true".strip()
     sacla_jax.configure(compile_cache=False)
     jax.config.update("jax_default_matmul_precision", args.precision)
     log_dir = tempfile.mkdtemp(prefix="sacla-profile-")
-    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype)
+    timing = {}
+    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype, timing)
     if args.hlo:
         with open(args.hlo, "w") as f:
             f.write(hlo_text)
@@ -192,6 +312,8 @@ def main(argv=None) -> int:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
     kernels, hlo = device_kernels(events), hlo_instructions(hlo_text)
+    if not kernels and jax.default_backend() == "cpu":
+        return print_cpu(args, events, hlo_text, hlo, wall, timing["untraced"])
     table = kernel_table(kernels, args.steps, args.top, hlo)
     table["by_stage"] = stage_table(kernels, args.steps, hlo)
     table.update(env=args.env, runs=args.runs, precision=args.precision, sac_dtype=args.sac_dtype,
@@ -210,6 +332,43 @@ def main(argv=None) -> int:
     for row in table["top"]:
         jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]
         print(f"| {row['op'][:90]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
+              f"{row['shape'][:40]} | {jax_op} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(table, f, indent=2)
+    return 0
+
+
+def print_cpu(args, events: list[dict], hlo_text: str, hlo: dict, wall: float, untraced: float) -> int:
+    """The CPU tables: by kind, by stage, by thread, the top ops (see the module docstring)."""
+    ops = host_ops(events)
+    if not ops:
+        raise SystemExit(f"no per-op events in the trace: is {TRACEME_FLAG}=true in XLA_FLAGS?")
+    wall_us, traced_us = untraced / args.steps * 1e6, wall / args.steps * 1e6
+    table = cpu_table(ops, args.steps, wall_us, hlo_kinds(hlo_text))
+    leaves = [(name, dur) for name, _, dur in ops]
+    table["by_stage"] = stage_table(leaves, args.steps, hlo)
+    table["top"] = kernel_table(leaves, args.steps, args.top, hlo)["top"]
+    table.update(env=args.env, runs=args.runs, devices=jax.device_count(), precision=args.precision,
+                 sac_dtype=args.sac_dtype, wall_us_per_step=wall_us, traced_wall_us_per_step=traced_us)
+    op_us = table["op_us_per_step"]
+    print(f"# CPU profile: {args.env}, {args.runs} runs on {jax.device_count()} devices, {args.steps} steps, "
+          f"jax {jax.__version__}")
+    print(f"wall {wall_us:,.0f} us/step untraced ({traced_us:,.0f} traced); ops {op_us:,.0f} us/step "
+          f"over all threads in {table['ops_per_step']:,.0f} ops/step; per thread "
+          + ", ".join(f"{t:,.0f}" for t in table["thread_us_per_step"] if t > 0.005 * op_us))
+    print(f"outside the ops (wall - busiest thread's ops): {table['outside_ops_us_per_step']:,.0f} us/step "
+          f"({table['outside_ops_us_per_step'] / wall_us:.0%} of wall)")
+    print("\n| kind | us/step | share of op time | ops/step |\n| --- | ---: | ---: | ---: |")
+    for kind, us, n in table["by_kind"]:
+        print(f"| {kind} | {us:,.0f} | {us / op_us:.0%} | {n:,.0f} |")
+    print("\n| stage | us/step | ops/step |\n| --- | ---: | ---: |")
+    for stage, us, n in table["by_stage"]:
+        print(f"| {stage} | {us:,.1f} | {n:,.1f} |")
+    print("\n| op | us/step | calls/step | shape | JAX op |\n| --- | ---: | ---: | --- | --- |")
+    for row in table["top"]:
+        jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]
+        print(f"| {row['op'][:60]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
               f"{row['shape'][:40]} | {jax_op} |")
     if args.json:
         with open(args.json, "w") as f:

@@ -1,4 +1,4 @@
-"""The GPU profile's trace reduction (experiments/gpu/profile.py) on a hand-made trace,
+"""The profile's trace reduction (experiments/profile.py), GPU and CPU, on hand-made traces,
 and its HLO attribution on a real compiled program."""
 
 import jax
@@ -8,8 +8,11 @@ import pytest
 from experiments.profile import (
     PHYSICS_STAGES,
     STAGES,
+    cpu_table,
     device_kernels,
     hlo_instructions,
+    hlo_kinds,
+    host_ops,
     kernel_kind,
     kernel_table,
     stage_of,
@@ -130,3 +133,54 @@ def test_the_training_step_names_every_stage_it_runs():
     named = stages_named(trainer.run_chunk.lower(state, 2))
     # The pendulum runs MJX's own step; the Fetch physics stages are tested with its env.
     assert set(STAGES) - set(PHYSICS_STAGES) <= named
+
+
+_CPU_HLO = """HloModule m
+
+%fused_dot (p0: f32[4,4], p1: f32[4,4]) -> f32[4,4] {
+  %p0 = f32[4,4]{1,0} parameter(0)
+  %p1 = f32[4,4]{1,0} parameter(1)
+  ROOT %d = f32[4,4]{1,0} dot(%p0, %p1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+%fused_dus (p0: f32[8,4], p1: f32[1,4], p2: s32[]) -> f32[8,4] {
+  %p0 = f32[8,4]{1,0} parameter(0)
+  %p1 = f32[1,4]{1,0} parameter(1)
+  %p2 = s32[] parameter(2)
+  %z = s32[] constant(0)
+  ROOT %u = f32[8,4]{1,0} dynamic-update-slice(%p0, %p1, %p2, %z)
+}
+
+%fused_add (p0: f32[4,4]) -> f32[4,4] {
+  %p0 = f32[4,4]{1,0} parameter(0)
+  ROOT %a = f32[4,4]{1,0} add(%p0, %p0), metadata={op_name="jit(f)/update/critic_update/add"}
+}
+
+ENTRY %main (a: f32[4,4], b: f32[8,4], c: f32[1,4], i: s32[]) -> f32[4,4] {
+  %a = f32[4,4]{1,0} parameter(0)
+  %ynn_fusion = f32[4,4]{1,0} fusion(%a, %a), kind=kCustom, calls=%fused_dot
+  %dus_fusion = f32[8,4]{1,0} fusion(%b, %c, %i), kind=kLoop, calls=%fused_dus
+  %copy.1 = f32[4,4]{1,0} copy(%ynn_fusion)
+  ROOT %add_fusion = f32[4,4]{1,0} fusion(%copy.1), kind=kLoop, calls=%fused_add
+}
+"""
+
+
+def test_cpu_ops_are_exclusive_and_sorted_by_kind():
+    kinds = hlo_kinds(_CPU_HLO)
+    assert kinds["ynn_fusion"] == "matmul"
+    assert kinds["dus_fusion"] == kinds["copy.1"] == "data movement"
+    assert kinds["add_fusion"] == "elementwise fusion"
+    assert hlo_instructions(_CPU_HLO)["add_fusion"][1] == "jit(f)/update/critic_update/add"
+    op = lambda name, ts, dur, tid=1: {"ph": "X", "tid": tid, "ts": ts, "dur": dur, "name": name,
+                                       "args": {"hlo_op": name}}
+    events = [op("while.1", 0.0, 100.0), op("ynn_fusion", 10.0, 50.0), op("add_fusion", 70.0, 20.0),
+              op("copy.1", 5.0, 30.0, tid=2), {"ph": "X", "tid": 1, "ts": 0.0, "dur": 500.0, "name": "x"}]
+    ops = sorted(host_ops(events))
+    assert ops == [("add_fusion", 1, 20.0), ("copy.1", 2, 30.0), ("while.1", 1, 30.0), ("ynn_fusion", 1, 50.0)]
+    table = cpu_table(ops, steps=2, wall_us_per_step=80.0, kinds={**kinds, "while.1": "control"})
+    assert table["op_us_per_step"] == 65.0
+    assert dict((k, us) for k, us, _ in table["by_kind"]) == {
+        "matmul": 25.0, "elementwise fusion": 10.0, "data movement": 15.0, "control": 15.0}
+    assert table["thread_us_per_step"] == [50.0, 15.0]
+    assert table["outside_ops_us_per_step"] == 30.0

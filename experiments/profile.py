@@ -17,8 +17,8 @@ so the trace has one host event per executed HLO op (thunk). Their times are mad
 exclusive (a loop's or a call's own time is what its body's ops leave), the ops are sorted
 into kinds (HLO_KINDS: matmul, elementwise and reduce fusions, data movement, control,
 other) and the table adds the time per thread and the wall time the ops do not cover
-(the thunk executor's dispatch between ops, and idle waits): wall, untraced, minus the
-op time of the busiest thread.
+(the thunk executor's dispatch between ops, and waits): wall, untraced, minus the op
+time of the busiest thread, and the traced wall in which no thread runs an op.
 
   python -m experiments.profile --runs 1 --steps 50         # on a CPU-only machine
 """
@@ -239,9 +239,22 @@ def host_ops(events: list[dict]) -> list[tuple[str, int, float]]:
     return out
 
 
+def busy_us(events: list[dict], skip: frozenset = frozenset()) -> float:
+    """Microseconds in which at least one thunk event of the trace runs, on any thread, but
+    for the ops named in `skip` (the loops, whose events span their bodies)."""
+    spans = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
+                   if e.get("ph") == "X" and "hlo_op" in (e.get("args") or {}) and e["args"]["hlo_op"] not in skip)
+    total, end = 0.0, float("-inf")
+    for start, stop in spans:
+        if stop > end:
+            total += stop - max(start, end)
+            end = stop
+    return total
+
+
 def cpu_table(ops: list[tuple[str, int, float]], steps: int, wall_us_per_step: float, kinds: dict) -> dict:
     """Per-step time of the CPU ops by kind and by thread, and the wall time (untraced) the
-    busiest thread's ops leave: dispatch between ops and waits."""
+    busiest thread's ops leave: dispatch between ops and waits for other threads."""
     by_kind, count, by_thread = collections.Counter(), collections.Counter(), collections.Counter()
     for name, tid, dur in ops:
         kind = kinds.get(name, "other")
@@ -345,7 +358,10 @@ def print_cpu(args, events: list[dict], hlo_text: str, hlo: dict, wall: float, u
     if not ops:
         raise SystemExit(f"no per-op events in the trace: is {TRACEME_FLAG}=true in XLA_FLAGS?")
     wall_us, traced_us = untraced / args.steps * 1e6, wall / args.steps * 1e6
-    table = cpu_table(ops, args.steps, wall_us, hlo_kinds(hlo_text))
+    kinds = hlo_kinds(hlo_text)
+    table = cpu_table(ops, args.steps, wall_us, kinds)
+    loops = frozenset(name for name, kind in kinds.items() if kind == "control")
+    table["idle_us_per_step"] = traced_us - busy_us(events, loops) / args.steps
     leaves = [(name, dur) for name, _, dur in ops]
     table["by_stage"] = stage_table(leaves, args.steps, hlo)
     table["top"] = kernel_table(leaves, args.steps, args.top, hlo)["top"]
@@ -358,7 +374,8 @@ def print_cpu(args, events: list[dict], hlo_text: str, hlo: dict, wall: float, u
           f"over all threads in {table['ops_per_step']:,.0f} ops/step; per thread "
           + ", ".join(f"{t:,.0f}" for t in table["thread_us_per_step"] if t > 0.005 * op_us))
     print(f"outside the ops (wall - busiest thread's ops): {table['outside_ops_us_per_step']:,.0f} us/step "
-          f"({table['outside_ops_us_per_step'] / wall_us:.0%} of wall)")
+          f"({table['outside_ops_us_per_step'] / wall_us:.0%} of wall); no op on any thread: "
+          f"{table['idle_us_per_step']:,.0f} us/step of the traced wall")
     print("\n| kind | us/step | share of op time | ops/step |\n| --- | ---: | ---: | ---: |")
     for kind, us, n in table["by_kind"]:
         print(f"| {kind} | {us:,.0f} | {us / op_us:.0%} | {n:,.0f} |")

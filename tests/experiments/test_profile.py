@@ -8,6 +8,7 @@ import pytest
 from experiments.profile import (
     PHYSICS_STAGES,
     STAGES,
+    busy_us,
     cpu_table,
     device_kernels,
     hlo_instructions,
@@ -184,3 +185,5 @@ def test_cpu_ops_are_exclusive_and_sorted_by_kind():
         "matmul": 25.0, "elementwise fusion": 10.0, "data movement": 15.0, "control": 15.0}
     assert table["thread_us_per_step"] == [50.0, 15.0]
     assert table["outside_ops_us_per_step"] == 30.0
+    assert busy_us(events) == 100.0  # while.1 covers its body
+    assert busy_us(events, frozenset({"while.1"})) == 75.0  # copy.1 overlaps ynn_fusion on another thread

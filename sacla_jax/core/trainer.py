@@ -16,7 +16,14 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 import envs
 from envs.wrappers import AutoReset
-from sacla_jax.core.buffer import Buffer, Transition, buffer_add, buffer_init, buffer_sample
+from sacla_jax.core.buffer import (
+    Buffer,
+    Transition,
+    buffer_add,
+    buffer_add_and_sample,
+    buffer_init,
+    buffer_sample,
+)
 from sacla_jax.core.config import Config, ConfigError, RunHyperparams, run_hyperparams
 from sacla_jax.core.sharding import pad_runs, padded_runs, replicated, runs_mesh, runs_sharding
 from sacla_jax.core.update import (
@@ -125,13 +132,18 @@ def make_run_step(config: Config, env, nets, update):
         info = env_state.info
         transition = Transition(obs, action, env_state.reward, info["next_obs"], info["terminated"])
         with jax.named_scope("buffer"):
-            buffer = buffer_add(rs.buffer, transition)
             # Gradient steps start once `learning_starts` transitions are stored: one step
             # before SB3, which trains once num_timesteps > learning_starts (101 stored).
             # Kept, so committed results reproduce; it is one gradient step in 200k. A
             # select, not a lax.cond: the update is needed on every step after the first
             # hundred anyway, and on a GPU a cond costs a device-to-host sync per step.
-            batch = buffer_sample(buffer, k_batch, config.batch_size)
+            # On the CPU the same values come from buffer_add_and_sample, in the form that
+            # XLA:CPU writes in place (buffer_add then buffer_sample copies buffer arrays).
+            if jax.default_backend() == "cpu":
+                buffer, batch = buffer_add_and_sample(rs.buffer, transition, k_batch, config.batch_size)
+            else:
+                buffer = buffer_add(rs.buffer, transition)
+                batch = buffer_sample(buffer, k_batch, config.batch_size)
         updated, metrics = jax.named_call(update, name="update")(rs.learner, batch, rs.hp, k_update)
         learning = step + 1 >= config.learning_starts
         with jax.named_scope("keep_healthy"):

@@ -85,3 +85,36 @@ def test_autoreset_keeps_true_next_obs_and_flags(pendulum):
     assert not np.allclose(final, prev_obs)
     assert state.info["last_length"] == state.info["last_return"] > 0
     assert state.info["episode_length"] == 0
+
+
+def test_add_and_sample_equals_add_then_sample():
+    # The trainer's fused form gathers from the buffer before the write and patches the
+    # rows that hit the written slot: the same buffer and batch as add, then sample, bit
+    # for bit, whether the buffer is empty, filling or wrapping around, and under vmap.
+    from sacla_jax.core.buffer import buffer_add_and_sample
+
+    fused = jax.jit(buffer_add_and_sample, static_argnums=3)
+    for count in (0, 1, 3, 4, 7):
+        buf = buffer_init(4, 3, 1)
+        for i in range(count):
+            buf = buffer_add(buf, _transition(float(i)))
+        new = _transition(100.0, terminated=1.0)
+        key = jax.random.PRNGKey(count)
+        want_buf = buffer_add(buf, new)
+        want = buffer_sample(want_buf, key, 64)
+        got_buf, got = fused(buf, new, key, 64)
+        leaves = jax.tree_util.tree_leaves
+        for a, b in zip(leaves((got_buf, got)), leaves((want_buf, want)), strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert 100.0 in np.asarray(got.reward)  # the new transition is drawn
+
+    stack = lambda *trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
+    bufs = stack(buffer_init(4, 3, 1), buffer_add(buffer_init(4, 3, 1), _transition(1.0)))
+    news = stack(_transition(7.0), _transition(8.0))
+    keys = jax.random.split(jax.random.PRNGKey(9), 2)
+    got_buf, got = jax.vmap(buffer_add_and_sample, in_axes=(0, 0, 0, None))(bufs, news, keys, 32)
+    want_buf = jax.vmap(buffer_add)(bufs, news)
+    want = jax.vmap(buffer_sample, in_axes=(0, 0, None))(want_buf, keys, 32)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves((got_buf, got)), leaves((want_buf, want)), strict=True):
+        np.testing.assert_array_equal(a, b)

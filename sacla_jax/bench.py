@@ -153,7 +153,10 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         times.append(time.perf_counter() - t0)
     rate = num_runs * chunk / statistics.median(times)
     devices = trainer.mesh.devices.size
-    floor_rate = peak * devices / flops_per_run_step if flops_per_run_step else float("nan")
+    # The host's CPU devices share its cores, and one device's matmul (the peak probe) already
+    # runs on all of them: on the CPU the floor is the host's peak, whatever the device count.
+    machine_peak = peak if jax.default_backend() == "cpu" else peak * devices
+    floor_rate = machine_peak / flops_per_run_step if flops_per_run_step else float("nan")
     return {
         "env": name,
         "runs": num_runs,
@@ -267,7 +270,8 @@ def main(argv=None) -> int:
           f"{platform.processor() or platform.machine()}, matmul precision {args.precision}, "
           f"SAC networks in {args.sac_dtype}")
     peak = matmul_peak_flops()
-    print(f"measured float32 matmul peak: {peak / 1e9:,.0f} GFLOP/s per device")
+    where = "on one device, which runs on all cores" if device.platform == "cpu" else "per device"
+    print(f"measured float32 matmul peak: {peak / 1e9:,.0f} GFLOP/s {where}")
     out = {"device": device.device_kind, "platform": device.platform, "matmul_peak_gflops": peak / 1e9}
     if not args.skip_env:
         out["env"] = _env_rows(names, args.env_batches)

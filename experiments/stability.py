@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -141,14 +142,32 @@ def certificate_lines(rows: list[dict]) -> list[str]:
                      f"{'yes' if c['beyond_hole'] else 'no'} | {r.get('stab_cert_feasible', math.nan):.1f} | "
                      f"{c['counts']['evaluated']:,} | {c['timings']['total']:.0f} |")
     zero = [r["certificate"]["zero_reason"] for r in certified if r["certificate"]["zero_reason"]]
-    reasons = sorted({reason.split(":")[0] for reason in zero})
-    if reasons:
-        lines += ["", "Why a level is zero: " + "; ".join(
-            next(reason for reason in zero if reason.startswith(x))
-            for x in reasons)]
+    kinds: dict[str, list[str]] = {}
+    for reason in zero:  # one line per kind of reason (the text up to its first number)
+        kinds.setdefault(re.split(r"[-\d]", reason, maxsplit=1)[0], []).append(reason)
+    for same in kinds.values():
+        lines += ["", f"Why the level is zero ({len(same)} run(s)), for example: {same[0]}"]
+    lines += ["", *_limiting_lines(certified)]
     assumptions = certified[0]["certificate"]["assumptions"]
     lines += ["", "Sound given: " + "; ".join(assumptions) + "."]
     return lines
+
+
+def _limiting_lines(certified: list[dict]) -> list[str]:
+    """What decided the levels: cells passed, the budget, and the deciding cell's decrease
+    against its Lipschitz term (dv_gap), the quantity a certifiable V must beat."""
+    passed = [r["certificate"]["counts"]["passed"] for r in certified]
+    spent = sum(bool(r["certificate"]["counts"]["budget_exhausted"]) for r in certified)
+    limiting = [r["certificate"]["failures"]["limiting"] for r in certified if r["certificate"]["failures"]["limiting"]]
+    out = [f"Cells that passed the decrease condition: {min(passed):,} to {max(passed):,} a run; the cell "
+           f"budget was spent in {spent} of {len(certified)} runs."]
+    if limiting:
+        dv = np.array([c["dv"] for c in limiting])
+        gap = np.array([c["dv_gap"] for c in limiting])
+        out.append(f"The deciding cell: dV at its centre {np.median(dv):+.3g} (median; {dv.min():+.3g} .. "
+                   f"{dv.max():+.3g}) against a Lipschitz term of {np.median(gap):.3g} (median; {gap.min():.3g} "
+                   f".. {gap.max():.3g}): a cell passes only where -dV exceeds it.")
+    return out
 
 
 def figure(label: str, rows: list[dict], arrays: dict, path: Path) -> None:

@@ -339,18 +339,7 @@ def main(argv=None) -> int:
     if not table["top"]:
         print("no device kernel events in the trace (the CPU backend records none)")
     print("by kind (us/step): " + ", ".join(f"{k} {v:,.0f}" for k, v in table["by_kind_us_per_step"].items()))
-    print("\n| stage | us/step | kernels/step |\n| --- | ---: | ---: |")
-    for stage, us, n in table["by_stage"]:
-        print(f"| {stage} | {us:,.1f} | {n:,.1f} |")
-    print("\n| op | us/step | calls/step | shape | JAX op |\n| --- | ---: | ---: | --- | --- |")
-    for row in table["top"]:
-        jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]
-        print(f"| {row['op'][:90]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
-              f"{row['shape'][:40]} | {jax_op} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(table, f, indent=2)
-    return 0
+    return _print_stages_and_top(args, table, "kernels", 90)
 
 
 def print_cpu(args, events: list[dict], hlo_text: str, hlo: dict, wall: float, untraced: float) -> int:
@@ -380,13 +369,18 @@ def print_cpu(args, events: list[dict], hlo_text: str, hlo: dict, wall: float, u
     print("\n| kind | us/step | share of op time | ops/step |\n| --- | ---: | ---: | ---: |")
     for kind, us, n in table["by_kind"]:
         print(f"| {kind} | {us:,.0f} | {us / op_us:.0%} | {n:,.0f} |")
-    print("\n| stage | us/step | ops/step |\n| --- | ---: | ---: |")
+    return _print_stages_and_top(args, table, "ops", 60)
+
+
+def _print_stages_and_top(args, table: dict, unit: str, op_width: int) -> int:
+    """The by-stage and top-op tables (unit: kernels or ops), then the JSON if asked."""
+    print(f"\n| stage | us/step | {unit}/step |\n| --- | ---: | ---: |")
     for stage, us, n in table["by_stage"]:
         print(f"| {stage} | {us:,.1f} | {n:,.1f} |")
     print("\n| op | us/step | calls/step | shape | JAX op |\n| --- | ---: | ---: | --- | --- |")
     for row in table["top"]:
         jax_op = row["jax_op"].removeprefix("jit(run_chunk)/while/body/")[-110:]
-        print(f"| {row['op'][:60]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
+        print(f"| {row['op'][:op_width]} | {row['us_per_step']:,.1f} | {row['calls_per_step']:.1f} | "
               f"{row['shape'][:40]} | {jax_op} |")
     if args.json:
         with open(args.json, "w") as f:

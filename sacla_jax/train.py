@@ -213,7 +213,8 @@ def _train_locked(config, out: Path, options: TrainOptions, log) -> dict:
         f"({', '.join(config.methods)} x {config.seeds} seed(s)) on {trainer.mesh.devices.size} "
         f"{jax.devices()[0].platform} device(s)"
         + (f", XLA options {dict(trainer.compiler_options)}" if trainer.compiler_options else "")
-        + "; the training step compiles first (tens of seconds on a CPU)")
+        + "; the training step compiles first"
+        + (" (tens of seconds on a CPU)" if jax.devices()[0].platform == "cpu" else ""))
     clock = SegmentClock(out, step, len(runs), trainer.mesh.devices.flatten())
     with _StopFlag() as stop:
         step, rows, steady = _Loop(config, trainer, out, runs, options, stop, clock.checkpointed).run(state, step)

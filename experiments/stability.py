@@ -25,7 +25,7 @@ from sacla_jax.eval.agreement import bootstrap_tau, difference_of_means, seeds_t
 SUBSETS = ("feasible", "all", "train_band")
 SUBSET_NOTE = {"feasible": "|theta| <= pi/2, the hinge's range", "all": "the paper's whole 71 x 71 grid",
                "train_band": "|theta| <= 0.2, where training episodes live"}
-COLUMNS = (("P_wm", "p_wm_sample"), ("P_true", "p_true"), ("D", "decrease"), ("B", "basin"),
+COLUMNS = (("P_wm", "p_wm_sample"), ("P_true", "p_true"), ("task", "task_basin"), ("D", "decrease"), ("B", "basin"),
            ("S_grid", "grid_sublevel"), ("S_cert", "cert"), ("S_cert/B", "cert_of_basin"),
            ("S_W/B", "oracle_of_basin"))
 
@@ -228,6 +228,7 @@ def report(run_dirs: list[Path], command: str, hardware: str, figures: Path | No
              "What the paper's one-step ROA % (P_wm) says against the true basin B (closed-loop rollouts "
              "in the MJX simulator), the trajectory-decrease set D, the grid-sampled sublevel share S_grid, "
              "the certified sublevel share S_cert, and what any V could certify of B (the oracle, S_W/B); "
+             "task is the share of starts that never pass |theta| = 0.2 (the task done, not settled); "
              "docs/stability.md defines each. Shares in % of the test points, mean +- std over seeds.", "",
              f"Command: `{command}`", "", f"Hardware: {hardware}", ""]
     for subset in SUBSETS:

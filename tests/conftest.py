@@ -40,6 +40,10 @@ TINY = dict(
     wm_hidden=(8,),
     log_every=150,
     checkpoint_every=150,
+    # One program over all runs: it compiles once, where blocks compile once per device.
+    # The blocked layout (the CPU's default) is checked by tests/core/test_blocks.py and,
+    # at full size, by the slow layout test in tests/test_faults.py.
+    runs_block=0,
 )
 
 

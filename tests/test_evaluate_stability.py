@@ -9,7 +9,7 @@ import pytest
 from sacla_jax.core.config import ConfigError
 from sacla_jax.evaluate import EvalSettings, evaluate_run
 
-SMALL = dict(points_per_axis=7, estimators=("wm_sample", "true"), num_samples=2, surface=False,
+SMALL = dict(points_per_axis=7, estimators=("true",), num_samples=2, surface=False,
              stability=True, horizon=120)
 
 

@@ -255,10 +255,10 @@ def _stability(run: _Loaded, rows, sets: dict, results: dict, opts: EvalSettings
     log(f"stability: rollouts took {time.perf_counter() - start:.0f} s")
     subsets = run.env.point_subsets(np.asarray(ps.points))
     lies = {e: res[f"lie_{e}"] for e in opts.estimators}
-    summaries, certify = [], opts.certificate
-    if certify and certificate.missing_attributes(run.env):
+    summaries, certify, missing = [], opts.certificate, certificate.missing_attributes(run.env)
+    if certify and missing:
         log(f"certificate: skipped, {type(run.env).__name__} does not describe a certificate domain "
-            f"(lacks {', '.join(certificate.missing_attributes(run.env))})")
+            f"(lacks {', '.join(missing)})")
         certify = False
     per_run = [{k: v[r] for k, v in per_point.items()} for r in range(len(rows))]
     certs = [None] * len(rows)
@@ -269,15 +269,15 @@ def _stability(run: _Loaded, rows, sets: dict, results: dict, opts: EvalSettings
                                   range(len(rows))))
     for r, row in enumerate(rows):
         one = per_run[r]
-        cert = None
+        cert = cert_v = None
         if certs[r] is not None:
-            cert, summary = certs[r]
+            cert, cert_v, summary = certs[r]
             summaries.append(summary)
             row.update(stab_cert_level=cert.c_cert, stab_cert_hole_level=cert.hole_level,
                        stab_cert_violations=summary["audit"]["violations"],
                        stab_cert_seconds=cert.timings["total"])
         numbers = stability.run_stability(one, res["v"][r], {e: lie[r] for e, lie in lies.items()}, subsets,
-                                          None if cert is None else cert.c_cert)
+                                          None if cert is None else cert.c_cert, cert_v)
         row.update({k: _finite_or_none(v) for k, v in numbers.items()})
     arrays = {f"basin_{k}{ps.suffix}": np.asarray(v) for k, v in per_point.items()}
     arrays.update({f"subset_{k}{ps.suffix}": np.asarray(v) for k, v in subsets.items()})
@@ -295,7 +295,8 @@ AUDIT_V_ROUNDING = 1e-6
 
 
 def _certify_one(run: _Loaded, r: int, points, subsets: dict, one: dict, cells, log):
-    """Run r's certificate and its audit against the rollouts `one` (basin_core's keys):
+    """(certificate, V_set at the points in float64, summary) of run r, the certificate
+    audited against the rollouts `one` (basin_core's keys):
     every certified start must converge, keep V_set below max(c_cert, c_hole), and keep
     the state in D (the certificate's stated assumption on the free axes)."""
     params = jax.tree_util.tree_map(lambda a: a[r], run.params)
@@ -318,7 +319,7 @@ def _certify_one(run: _Loaded, r: int, points, subsets: dict, one: dict, cells, 
     log(f"certificate: {label}: c_cert {cert.c_cert:.4g} (hole {cert.hole_level:.3g}), "
         f"{int(audit.certified.sum())} test points certified, audit {verdict}, {cert.timings['total']:.0f} s"
         + (f"; {cert.zero_reason}" if cert.zero_reason else ""))
-    return cert, summary
+    return cert, v0, summary
 
 
 def _roa_json(run_dir, run: _Loaded, opts: EvalSettings, num_samples, eq_radius, described, rows,

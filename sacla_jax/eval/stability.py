@@ -46,13 +46,16 @@ def oracle_sublevel_mask(basin: dict) -> np.ndarray:
     return converged & (cost < level)
 
 
-def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float | None = None) -> dict:
+def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float | None = None,
+                  cert_v=None) -> dict:
     """Scalars of ONE run: {stab_<name>_<subset>: value}, shares in %.
 
     basin: per-point arrays of eval/basin.py (converged, decrease, limit_contact, task,
     converged_2t, finite); v: V_set at the points (n,); lies: {estimator: one-step LV (n,)}
     (wm_sample, wm_mean, true: whichever the evaluation has); subsets: {name: bool (n,)};
-    cert_level: c_cert, or None where no certificate was computed.
+    cert_level: c_cert, or None where no certificate was computed; cert_v: V_set at the
+    points as the certificate computes it (float64), so that S_cert counts the same points
+    as its audit (default v).
     """
     v = np.asarray(v, float)
     b = np.asarray(basin["converged"], bool)
@@ -78,7 +81,7 @@ def run_stability(basin: dict, v, lies: dict, subsets: dict, cert_level: float |
         if "cost" in basin:
             row["oracle_of_basin"] = _share(oracle & b, b & mask) if np.any(b & mask) else float("nan")
         if cert_level is not None:
-            certified = v < cert_level
+            certified = (v if cert_v is None else np.asarray(cert_v, float)) < cert_level
             row["cert"] = _share(certified, mask)
             row["cert_of_basin"] = _share(certified & b, b & mask) if np.any(b & mask) else float("nan")
         out.update({f"{PREFIX}{key}_{name}": value for key, value in row.items()})

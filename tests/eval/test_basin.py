@@ -299,8 +299,7 @@ def test_batched_evaluation_equals_each_run_alone(tiny_params):
                             "finite_2t", "first_entry", "last_outside", "first_violation", "max_v", "v_start",
                             "final_error", "max_abs", "cost"}
     for key, value in batched.items():
-        assert value.shape[:2] == (num_runs, 7), key
-    assert batched["max_abs"].shape == (num_runs, 7, 4)
+        assert value.shape == ((num_runs, 7, 4) if key == "max_abs" else (num_runs, 7)), key
     # every path starts at its point, so its largest |x| per axis is at least the start's
     assert np.all(np.asarray(batched["max_abs"]) >= np.abs(np.asarray(points))[None] - 1e-6)
     assert batched["converged"].dtype == bool and batched["first_entry"].dtype == jnp.int32

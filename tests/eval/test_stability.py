@@ -54,3 +54,13 @@ def test_oracle_share_is_the_basin_below_the_cheapest_failure():
     basin["cost"] = np.array([1.0, 5.0, 9.0, 7.0, np.inf])  # cheapest non-converged: 7
     out = run_stability(basin, np.zeros(5), {}, {"all": np.ones(5, bool)})
     assert out["stab_oracle_of_basin_all"] == pytest.approx(100 * 2 / 3)  # costs 1 and 5 of 1, 5, 9
+
+
+def test_the_certified_share_counts_by_the_certificates_own_v():
+    # v (float32 from the network) and cert_v (the certificate's float64 V) may differ at
+    # the level: S_cert follows cert_v, as the audit does
+    basin = _basin([1, 1])
+    out = run_stability(basin, np.array([0.1, 0.3]), {}, {"all": np.ones(2, bool)}, cert_level=0.2,
+                        cert_v=np.array([0.25, 0.1]))
+    assert out["stab_cert_all"] == pytest.approx(50.0)
+    assert out["stab_cert_of_basin_all"] == pytest.approx(50.0)

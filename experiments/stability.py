@@ -232,7 +232,8 @@ def report(run_dirs: list[Path], command: str, hardware: str, figures: Path | No
              "docs/stability.md defines each. Shares in % of the test points, mean +- std over seeds.", "",
              f"Command: `{command}`", "", f"Hardware: {hardware}", ""]
     for subset in SUBSETS:
-        lines += [f"## Shares on {'all' if subset == 'all' else 'the ' + subset.replace('_', ' ')} points ({SUBSET_NOTE[subset]})", "",
+        which = "all" if subset == "all" else "the " + subset.replace("_", " ")
+        lines += [f"## Shares on {which} points ({SUBSET_NOTE[subset]})", "",
                   *shares_table(rows, subset), ""]
     lines += ["## The one-step sign as a classifier of basin membership (feasible points)", "",
               *classifier_table(rows), "", "## Does the paper's metric track stability?", "", *tau_lines(rows),

@@ -61,7 +61,8 @@ Choices (and why):
   and c_cert <= c_hole is flagged (`beyond_hole`): then nothing outside the hole is certified.
 - The paper's form |net(x)| + eps attains its minimum eps on the whole surface {net = 0}, where V cannot
   decrease: no hole (a hole {V <= c} would be a slab around that surface, not around g), the certifier
-  gives a level <= eps, i.e. an empty set, and c_cert = 0 is reported with that reason.
+  gives a level <= eps, i.e. an empty set, and c_cert = 0 is reported with that reason. Where net changes
+  sign on D (a fixed sample says) the search is skipped: it could only confirm that (Settings.search_abs).
 
 Soundness: {x in D : V_set(x) < c_cert} is forward invariant and V_set falls by at least margin_abs a step
 outside the hole, GIVEN the Jacobian bound Db (estimated; a too small factor certifies too much, which
@@ -477,6 +478,9 @@ class Settings(NamedTuple):
     max_evaluations: int | None = 600_000  # refinement budget in cells (the level stays sound when spent)
     split_boundary: bool = True  # refine cells failing by the boundary rule alone (a slightly higher level)
     batch_size: int = 4096
+    # The abs form's level is 0 whenever net changes sign on D (_zero_reason): its search is skipped
+    # (no cell stepped) unless search_abs, which runs it for the raw level and the failing cells.
+    search_abs: bool = False
 
 
 class RunCertificate(NamedTuple):
@@ -581,6 +585,9 @@ def certify_closed_loop(env, policy: Callable, policy_params, nlf: LyapunovNet, 
     bounds = SplitBounds(VSetGradInterval(nlf.form, float(nlf.eps), kept))
     v_floor = float(nlf.eps) if nlf.form == "abs" else 0.0  # V_set >= v_floor everywhere
     floor = max(v_floor, (1 + HOLE_SLACK) * hole)  # below it the exact level is of no use
+    abs_capped = nlf.form == "abs" and not settings.search_abs and _net_changes_sign(nlf_params, lo, hi)
+    if abs_capped:  # c_cert is 0 whatever the search would find: stop before stepping any cell
+        floor = math.inf
     t = time.perf_counter()
     cert = C.certify(C.HostStep(host_step), VSet(nlf, kept), lo, hi, spacing, bounds_fn=bounds,
                      margin_rel=settings.margin_rel, margin_abs=settings.margin_abs, hole_level=hole,
@@ -593,7 +600,11 @@ def certify_closed_loop(env, policy: Callable, policy_params, nlf: LyapunovNet, 
     timings["certify_step"], timings["lip_f"] = step_time[0], table.seconds
 
     c_cert, zero_reason, stop_reason = float(cert.level), "", ""
-    if cert.stopped_at_floor:
+    if abs_capped:
+        stop_reason = ("not searched: the abs form's minimum eps is attained where net changes sign on D, so no "
+                       "level above it is certified (Settings.search_abs searches anyway); the level reported is "
+                       "the lowest lower bound of V_set over the coarse cells, a sound lower bound")
+    elif cert.stopped_at_floor:
         stop_reason = (f"stopped early: the level is sure to end at or below {floor:.4g}"
                        f" (lowest failing leaf so far {cert.level:.4g}; lowest V_set at a centre with dV >= 0 or "
                        f"its step outside D {cert.witness_level:.4g}), so nothing beyond the hole is certified; "
@@ -629,12 +640,16 @@ def certify_closed_loop(env, policy: Callable, policy_params, nlf: LyapunovNet, 
         assumptions=tuple(assumptions), timings=timings, certificate=cert)
 
 
+def _net_changes_sign(nlf_params, lo, hi) -> bool:
+    """Whether the abs form's net takes both signs on a fixed sample of D (then {net = 0} meets D)."""
+    net = net_values(nlf_params, np.random.default_rng(0).uniform(lo, hi, (4096, len(lo))))
+    return bool((net > 0).any() and (net < 0).any())
+
+
 def _zero_reason(nlf: LyapunovNet, nlf_params, lo, hi, cert: C.Certificate) -> str:
     if nlf.form == "abs":
-        x = np.random.default_rng(0).uniform(lo, hi, (4096, len(lo)))
-        net = net_values(nlf_params, x)
-        sign_change = bool((net > 0).any() and (net < 0).any())
-        where = ("net changes sign on D" if sign_change else "net keeps one sign on this sample of D")
+        where = ("net changes sign on D" if _net_changes_sign(nlf_params, lo, hi)
+                 else "net keeps one sign on this sample of D")
         return (f"abs form: V = |net| + eps >= eps attains its minimum eps on the surface {{net = 0}} ({where}), "
                 f"where V cannot decrease: no sublevel set above the minimum is certified (c_cert = 0 by "
                 f"construction; raw level {cert.level:.3g})")

@@ -269,13 +269,26 @@ def test_abs_form_level_is_zero_and_reported(env, lqr):
     nlf, nlf_params = abs_nlf()
     points = grid_points(0.2, 0.8)
     result = CE.certify_closed_loop(env, policy, policy_params(k), nlf, nlf_params, points=points,
-                                    velocity_bound=VELOCITY_BOUND, settings=SETTINGS._replace(max_depth=3))
+                                    velocity_bound=VELOCITY_BOUND,
+                                    settings=SETTINGS._replace(max_depth=3, search_abs=True))
+    assert result.counts["evaluated"] > 0
     assert result.level <= nlf.eps  # every cell on the surface theta = 0 fails: V cannot decrease there
     assert result.c_cert == 0.0 and result.hole_level == 0.0 and not result.forward_invariant
     assert "abs form" in result.zero_reason and "changes sign" in result.zero_reason
     assert result.shares["all"] == 0.0
     limiting = result.failures["limiting"]
     assert "decrease" in limiting["reasons"]
+
+
+def test_abs_form_search_is_skipped_by_default(env, lqr):
+    """The default settings step no cell for the abs form (its level is 0 by construction) and say so."""
+    k, _ = lqr
+    nlf, nlf_params = abs_nlf()
+    result = CE.certify_closed_loop(env, policy, policy_params(k), nlf, nlf_params, points=grid_points(0.2, 0.8),
+                                    velocity_bound=VELOCITY_BOUND, settings=SETTINGS._replace(max_depth=3))
+    assert result.counts["evaluated"] == 0 and result.counts["passed"] == 0
+    assert result.c_cert == 0.0 and result.level <= nlf.eps and result.shares["all"] == 0.0
+    assert "not searched" in result.stop_reason and "changes sign" in result.zero_reason
 
 
 # ----------------------------------------------------------------------------- a wrong L_F factor

@@ -272,11 +272,11 @@ def cpu_table(ops: list[tuple[str, int, float]], steps: int, wall_us_per_step: f
 
 
 def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: str = "float32",
-                timing: dict | None = None) -> tuple[float, str]:
+                timing: dict | None = None, runs_block: int = -1) -> tuple[float, str]:
     """Compile a chunk of `steps` scanned training steps, run it twice untimed (past
     learning_starts) and once timed, then once under the profiler; returns the traced wall
     time and the compiled program's HLO text (`timing["untraced"]` gets the timed run's)."""
-    config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype)
+    config = bench_config(env, num_runs, steps, 3, sac_dtype=sac_dtype, runs_block=runs_block)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     compiled = trainer.run_chunk.lower(state, steps).compile()  # of one block with runs_block (the CPU's)
@@ -285,7 +285,7 @@ def trace_steps(num_runs: int, env: str, steps: int, log_dir: str, sac_dtype: st
         state, _ = run(state)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    state, _ = compiled(state)
+    state, _ = run(state)
     jax.block_until_ready(state)
     if timing is not None:
         timing["untraced"] = time.perf_counter() - t0
@@ -305,6 +305,9 @@ def main(argv=None) -> int:
     parser.add_argument("--precision", default="highest", choices=("default", "high", "highest"))
     parser.add_argument("--sac-dtype", default="float32", choices=("float32", "bfloat16"),
                         help="compute dtype of the actor and critics (config sac_dtype)")
+    parser.add_argument("--runs-block", type=int, default=-1,
+                        help="runs per program (Config.runs_block; -1 the device's default). On the CPU a trace "
+                             "of runs_block 1 holds only part of the blocks' ops: profile many runs with 0")
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--json", default=None, help="also write the table to this file")
     parser.add_argument("--hlo", default=None, help="also write the compiled program's HLO text to this file")
@@ -315,7 +318,8 @@ def main(argv=None) -> int:
     jax.config.update("jax_default_matmul_precision", args.precision)
     log_dir = tempfile.mkdtemp(prefix="sacla-profile-")
     timing = {}
-    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype, timing)
+    wall, hlo_text = trace_steps(args.runs, args.env, args.steps, log_dir, args.sac_dtype, timing,
+                                 args.runs_block)
     if args.hlo:
         with open(args.hlo, "w") as f:
             f.write(hlo_text)

@@ -585,7 +585,8 @@ def certify_closed_loop(env, policy: Callable, policy_params, nlf: LyapunovNet, 
     bounds = SplitBounds(VSetGradInterval(nlf.form, float(nlf.eps), kept))
     v_floor = float(nlf.eps) if nlf.form == "abs" else 0.0  # V_set >= v_floor everywhere
     floor = max(v_floor, (1 + HOLE_SLACK) * hole)  # below it the exact level is of no use
-    abs_capped = nlf.form == "abs" and not settings.search_abs and _net_changes_sign(nlf_params, lo, hi)
+    sign_change = nlf.form == "abs" and _net_changes_sign(nlf_params, lo, hi)
+    abs_capped = sign_change and not settings.search_abs
     if abs_capped:  # c_cert is 0 whatever the search would find: stop before stepping any cell
         floor = math.inf
     t = time.perf_counter()
@@ -611,7 +612,7 @@ def certify_closed_loop(env, policy: Callable, policy_params, nlf: LyapunovNet, 
                        f"the level reported is a sound lower bound")
     if not c_cert > v_floor:
         c_cert = 0.0
-        zero_reason = _zero_reason(nlf, nlf_params, lo, hi, cert)
+        zero_reason = _zero_reason(nlf, sign_change, cert)
     shares = {}
     if points is not None:
         points = np.asarray(points, float)
@@ -646,10 +647,9 @@ def _net_changes_sign(nlf_params, lo, hi) -> bool:
     return bool((net > 0).any() and (net < 0).any())
 
 
-def _zero_reason(nlf: LyapunovNet, nlf_params, lo, hi, cert: C.Certificate) -> str:
+def _zero_reason(nlf: LyapunovNet, sign_change: bool, cert: C.Certificate) -> str:
     if nlf.form == "abs":
-        where = ("net changes sign on D" if _net_changes_sign(nlf_params, lo, hi)
-                 else "net keeps one sign on this sample of D")
+        where = "net changes sign on D" if sign_change else "net keeps one sign on this sample of D"
         return (f"abs form: V = |net| + eps >= eps attains its minimum eps on the surface {{net = 0}} ({where}), "
                 f"where V cannot decrease: no sublevel set above the minimum is certified (c_cert = 0 by "
                 f"construction; raw level {cert.level:.3g})")

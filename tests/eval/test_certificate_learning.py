@@ -42,13 +42,12 @@ def v_fn(layers, x):
     return jnp.sum((phi(layers, x) - phi(layers, jnp.zeros(2))) ** 2, -1) + EPS * jnp.sum(x**2, -1)
 
 
-def train(key, steps=1500, batch=256, cex_batch=64):
+def train(layers, key, steps=1500, batch=256, cex_batch=64):
     """Adam on the mean margin hinge over fresh domain samples and counterexamples moved by the
     cert method's ascent (and refreshed), as the cert methods' NLF step does with the env's step."""
     lo, hi = jnp.asarray(LO, jnp.float32), jnp.asarray(HI, jnp.float32)
     a = jnp.asarray(A.T, jnp.float32)
-    k_init, k_cex, k_loop = jax.random.split(key, 3)
-    layers = init_layers(k_init)
+    k_cex, k_loop = jax.random.split(key)
     opt = optax.adam(3e-3)
 
     def excess(params, x):
@@ -58,7 +57,10 @@ def train(key, steps=1500, batch=256, cex_batch=64):
         params, opt_state, cex = carry
         k_dom, k_fresh, k_keep = jax.random.split(k, 3)
         x = jnp.concatenate([jax.random.uniform(k_dom, (batch, 2), minval=lo, maxval=hi), cex])
-        loss, grad = jax.value_and_grad(lambda p: jnp.mean(jax.nn.relu(excess(p, x))))(params)
+        def hinge(p):
+            return jnp.mean(certificate_loss.margin_hinge(v_fn(p, x), v_fn(p, x @ a), KAPPA))
+
+        loss, grad = jax.value_and_grad(hinge)(params)
         updates, opt_state = opt.update(grad, opt_state)
         params = optax.apply_updates(params, updates)
         moved = certificate_loss.ascend(cex, lambda y: excess(params, y), lo, hi, 0.01)
@@ -99,10 +101,11 @@ def certified_share(layers, points):
 
 
 def test_trained_structural_v_certifies_nearly_the_analytic_set():
-    """From a random start that certifies 7 % of the analytic set, training reaches 82 % of it (85-90 %
+    """From a random start that certifies 7 % of the analytic set, training reaches 82 % of it (87-89 %
     for seeds 1-3): the bar is 70 %, and at least 3x the start."""
-    key = jax.random.PRNGKey(0)
-    layers, losses = train(key)
+    k_init, k_train = jax.random.split(jax.random.PRNGKey(0))
+    start = init_layers(k_init)
+    layers, losses = train(start, k_train)
     assert losses[-100:].mean() < 0.1 * losses[:100].mean(), (losses[:100].mean(), losses[-100:].mean())
     points = np.stack(np.meshgrid(np.linspace(LO[0], HI[0], 201), np.linspace(LO[1], HI[1], 201)), -1).reshape(-1, 2)
     analytic = float(np.mean(np.einsum("ni,ij,nj->n", points, P, points) < C_STAR))
@@ -112,5 +115,5 @@ def test_trained_structural_v_certifies_nearly_the_analytic_set():
     assert certified.mean() >= 0.7 * analytic, (certified.mean(), analytic)
     outside_hole = certified & (v_points > cert.hole_level)
     assert outside_hole.any() and np.all(dv[outside_hole] < 0)  # sound on the points
-    start_cert, start_v, _ = certified_share(init_layers(jax.random.split(key, 3)[0]), points)
+    start_cert, start_v, _ = certified_share(start, points)
     assert np.mean(start_v < start_cert.level) * 3 <= certified.mean()

@@ -53,7 +53,7 @@ def _train(sub) -> None:
                    "the flags and --set given beside it win")
     p.add_argument("--methods", default=None,
                    help="comma list of sac, sacla:BETA, polyc:BETA, cert:BETA[:OPTIONS] (default sacla:0.5); "
-                   "cert's OPTIONS: no-margin, no-domain, no-cex, true-lie, joined with +")
+                   "cert's OPTIONS: no-margin, no-domain, no-cex, true-lie, settle, joined with +")
     p.add_argument("--seeds", type=int, default=None, help="seeds per method (default 1)")
     p.add_argument("--seed-offset", type=int, default=None, help="first seed (default 0)")
     p.add_argument("--steps", type=int, default=None, help="env steps per run (default: the env's preset)")

@@ -36,6 +36,14 @@ def margin_hinge(v_x, v_next, kappa, delta: float = DELTA):
     return jax.nn.relu(relative_excess(v_x, v_next, kappa, delta))
 
 
+def settle_penalty(v_x, v_next, kappa, delta: float = DELTA):
+    """Per transition min(1, margin_hinge) on the env's own step x -> x' (cert:BETA:settle):
+    the shaped reward subtracts it, so the policy is paid for steps that contract V by the
+    fraction kappa, near the equilibrium too, where the relative form does not vanish with
+    V. Capped at 1 so that one penalised step costs at most one step's weight."""
+    return jnp.minimum(1.0, margin_hinge(v_x, v_next, kappa, delta))
+
+
 def risk_with_margin(lie, v_x, v_goal, kappa):
     """The paper's Lyapunov risk with a margin on the replayed states,
     E[max(0, LV(x) + kappa V(x)) + V(g)^2]: the paper's eq. 2 at kappa = 0."""

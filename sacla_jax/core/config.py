@@ -33,7 +33,9 @@ class ConfigError(ValueError):
 # Methods are data: (w_r, w_L, w_P) weights of the shaped reward (docs/method.md).
 
 
-CERT_FLAGS = ("no-margin", "no-domain", "no-cex", "true-lie")  # ablations of the cert method
+# options of the cert method: ingredients left out (no-*), the true step for its Lie
+# derivative (true-lie), and a policy paid for steps that contract V (settle)
+CERT_FLAGS = ("no-margin", "no-domain", "no-cex", "true-lie", "settle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,14 +61,17 @@ class Method:
             return (1.0 - self.beta, self.beta, 0.0)
         return (1.0 - self.beta, 0.0, self.beta)
 
-    def certificate_weights(self, kappa: float) -> tuple[float, float, float, float]:
-        """(kappa, w_domain, w_cex, w_true_lie) of the NLF's certificate terms
-        (core/certificate_loss.py): all 0 but for cert, whose flags switch each one."""
+    def certificate_weights(self, kappa: float) -> tuple[float, float, float, float, float]:
+        """(kappa, w_domain, w_cex, w_true_lie, w_settle) of the certificate terms
+        (core/certificate_loss.py): all 0 but for cert, whose flags switch each one. The
+        settle penalty's weight is w_r = 1 - beta: at most a pendulum step's reward, so
+        ending an episode never pays."""
         if self.name != "cert":
-            return (0.0, 0.0, 0.0, 0.0)
-        off = set(self.flags)
-        return (0.0 if "no-margin" in off else kappa, 0.0 if "no-domain" in off else 1.0,
-                0.0 if "no-cex" in off else 1.0, 1.0 if "true-lie" in off else 0.0)
+            return (0.0, 0.0, 0.0, 0.0, 0.0)
+        on = set(self.flags)
+        return (0.0 if "no-margin" in on else kappa, 0.0 if "no-domain" in on else 1.0,
+                0.0 if "no-cex" in on else 1.0, 1.0 if "true-lie" in on else 0.0,
+                1.0 - self.beta if "settle" in on else 0.0)
 
 
 def _parse_flags(spec: str, text: str) -> tuple[str, ...]:
@@ -213,6 +218,11 @@ class Config:
     def true_lie_terms(self) -> bool:
         """Whether the program steps the true env inside the NLF update (a cert run with true-lie)."""
         return any(m.name == "cert" and "true-lie" in m.flags for m in self.method_objs)
+
+    @property
+    def settle_terms(self) -> bool:
+        """Whether the program computes the settle penalty of the shaped reward (a cert run with settle)."""
+        return any(m.name == "cert" and "settle" in m.flags for m in self.method_objs)
 
     @property
     def num_runs(self) -> int:
@@ -476,6 +486,7 @@ class RunHyperparams(NamedTuple):
     w_domain: jnp.ndarray = 0.0
     w_cex: jnp.ndarray = 0.0
     w_true_lie: jnp.ndarray = 0.0
+    w_settle: jnp.ndarray = 0.0  # the shaped reward's settle penalty (cert:BETA:settle)
 
 
 def run_hyperparams(config: Config) -> RunHyperparams:
@@ -495,4 +506,5 @@ def run_hyperparams(config: Config) -> RunHyperparams:
         w_domain=c[:, 1],
         w_cex=c[:, 2],
         w_true_lie=c[:, 3],
+        w_settle=c[:, 4],
     )

@@ -201,6 +201,15 @@ class _CertBatch(NamedTuple):
         return (1.0 - hp.w_true_lie) * wm + hp.w_true_lie * true
 
 
+def _settle_penalty(nets: Networks, nlf_params, batch: Transition, equilibrium, hp: RunHyperparams):
+    """certificate_loss.settle_penalty on the replayed transitions, with V_set(x) = V(x, g(x))
+    on both sides, as the certificate measures it."""
+    v_fn = _v_fn(nets, nlf_params)
+    v_x = v_fn(batch.obs, equilibrium(batch.obs))
+    v_next = v_fn(batch.next_obs, equilibrium(batch.next_obs))
+    return certificate_loss.settle_penalty(v_x, v_next, hp.kappa)
+
+
 def _wm_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, batch: Transition):
     """2. Gaussian NLL on the replayed transitions."""
 
@@ -307,7 +316,10 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int, c
             lie, _, v_g = lyapunov.lie_terms(
                 _v_fn(nets, nlf_params), x, g, _wm_draws(nets, config, wm_params, x, u, k_noise)
             )
-            reward = jax.lax.stop_gradient(lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P))
+            reward = lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P)
+            if config.settle_terms:  # compiled in only then: the other programs are unchanged
+                reward = reward - hp.w_settle * _settle_penalty(nets, nlf_params, batch, equilibrium, hp)
+            reward = jax.lax.stop_gradient(reward)
         pi_next = jax.lax.stop_gradient(pi_next)
         critic_params, critic_opt, critic_loss = jax.named_call(_critic_step, name="critic_update")(
             nets, p, opt, hp, batch, reward, pi_next, k_next)

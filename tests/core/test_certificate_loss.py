@@ -24,6 +24,14 @@ def test_margin_hinge_and_excess_by_hand():
     np.testing.assert_allclose(grad, [0.0, -0.9 / 3.0, -0.9, -0.9 / 5.0], rtol=1e-6)
 
 
+def test_settle_penalty_by_hand_is_the_hinge_capped_at_one():
+    v = jnp.array([2.0, 2.0, 0.0, 1.0])
+    v_next = jnp.array([1.0, 1.9, 0.5, 9.0])
+    # kappa 0.1, delta 1: hinge 0, 0.1 / 3, 0.5, 8.1 / 2 -> capped at 1
+    got = C.settle_penalty(v, v_next, 0.1, delta=1.0)
+    np.testing.assert_allclose(got, [0.0, 0.1 / 3.0, 0.5, 1.0], rtol=1e-6)
+
+
 def test_risk_with_margin_is_the_papers_at_kappa_zero():
     lie = jnp.array([-0.5, 0.2, 0.0])
     v_x, v_g = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.1, 0.0, 0.2])
@@ -98,7 +106,11 @@ def test_cert_methods_are_data_and_the_papers_methods_get_zero_weights():
     np.testing.assert_allclose(hp.w_domain, [0.0, 0.0, 1.0, 1.0])
     np.testing.assert_allclose(hp.w_cex, [0.0, 0.0, 1.0, 1.0])
     np.testing.assert_allclose(hp.w_true_lie, [0.0, 0.0, 0.0, 1.0])
-    assert config.certificate_terms and config.true_lie_terms
+    np.testing.assert_allclose(hp.w_settle, [0.0, 0.0, 0.0, 0.0])
+    assert config.certificate_terms and config.true_lie_terms and not config.settle_terms
+    settle = preset("pendulum", methods=("sacla:0.5", "cert:0.25:settle"), seeds=1)
+    np.testing.assert_allclose(run_hyperparams(settle).w_settle, [0.0, 0.75])
+    assert settle.settle_terms
     assert not preset("pendulum", methods=("sac", "sacla:0.5")).certificate_terms
     assert parse_method("cert:0.5:true-lie+no-cex").label == "cert:0.5:no-cex+true-lie"
     bad_specs = (("cert:0.5:fast", "unknown cert option 'fast'"), ("sacla:0.5:no-cex", "only cert takes options"))

@@ -16,7 +16,7 @@ from sacla_jax.core import sac
 from sacla_jax.core.buffer import Transition
 from sacla_jax.core.config import RunHyperparams, preset
 from sacla_jax.core.networks import Actor
-from sacla_jax.core.update import init_learner, make_networks, make_update
+from sacla_jax.core.update import CertTerms, init_learner, make_networks, make_update
 
 B, OBS, ACT = 16, 4, 1
 LRS = dict(actor_lr=3e-3, critic_lr=5e-3, alpha_lr=7e-3, nlf_lr=2e-3, wm_lr=4e-3)
@@ -189,3 +189,28 @@ def test_critic_target_and_losses_by_hand():
     assert float(sac.critic_loss(q, y)) == pytest.approx(0.5 * (0.19**2 / 2 + (0.81**2 + 1.0) / 2), rel=1e-5)
     # actor: mean(alpha logp - min q) = mean(0.2 * (0.5, -1) - (1, 2))
     assert float(sac.actor_loss(q, jnp.array([0.5, -1.0]), 0.2)) == pytest.approx((0.1 - 1.0 - 0.2 - 2.0) / 2)
+
+
+def test_the_settle_penalty_lowers_the_shaped_reward_by_its_weight(setup):
+    """cert:BETA:settle: the mean shaped reward falls by w_settle x the capped relative hinge
+    of V_set along the replayed steps, written out here with the NLF the step produced."""
+    _, nets, state, batch, _ = setup
+    config = preset("pendulum", methods=("cert:0.5:settle",), actor_hidden=(8,), critic_hidden=(8,),
+                    nlf_hidden=(8,), wm_hidden=(8,), batch_size=B, cert_domain_batch=8, cert_cex_batch=8)
+    lo, hi = -jnp.ones(OBS), jnp.ones(OBS)
+    cert = CertTerms(lambda key, n: jax.random.uniform(key, (n, OBS), minval=lo, maxval=hi), lo, hi, None)
+    state = state._replace(cex=cert.sample_states(jax.random.PRNGKey(5), config.cert_cex_batch))
+    update = jax.jit(make_update(nets, config, _equilibrium, ACT, cert))
+    kappa, w_settle = 0.1, 0.5
+    hp = RunHyperparams(*map(jnp.float32, (0.5, 0.5, 0.0)), gamma=jnp.float32(0.97), tau=jnp.float32(0.05),
+                        **{k: jnp.float32(v) for k, v in LRS.items()}, kappa=jnp.float32(kappa),
+                        w_domain=jnp.float32(1.0), w_cex=jnp.float32(1.0))
+    key = jax.random.PRNGKey(6)
+    new, without = update(state, batch, hp, key)
+    _, with_settle = update(state, batch, hp._replace(w_settle=jnp.float32(w_settle)), key)
+    v_set = lambda s: nets.nlf.apply(new.params.nlf, s, _equilibrium(s))
+    v_x, v_next = v_set(batch.obs), v_set(batch.next_obs)
+    hinge = np.minimum(1.0, np.maximum(0.0, v_next - (1 - kappa) * v_x) / (v_x + 1e-6))
+    assert 0.0 < hinge.mean() < 1.0  # the case exercises the hinge, not only its cap or zero
+    drop = float(without["shaped_reward"]) - float(with_settle["shaped_reward"])
+    assert drop == pytest.approx(w_settle * float(hinge.mean()), rel=1e-4)

@@ -3,9 +3,13 @@
   python -m experiments.paper --env pendulum                  # 4 methods x 5 seeds, 200k steps
   python -m experiments.paper --env pendulum --steps 50000    # a shortened grid, stated as such
   python -m experiments.paper --env pendulum --report-only runs/paper-pendulum
+  python -m experiments.paper --env pendulum --stability      # and the stability report
 
 Writes experiments/results/<env>.md: our ROA % by all three estimators beside the paper's
-numbers, with the hardware, the wall time and the exact command.
+numbers, with the hardware, the wall time and the exact command. With --stability (pendulum)
+it also trains the structural-V grid (configs/pendulum_structural.json: the paper's methods
+and cert:0.5), evaluates both grids with `evaluate --stability` and writes
+experiments/results/<env>_stability.md (experiments/stability.py) with its figures.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import jax
 from PIL import Image
 
 import sacla_jax
+from experiments import stability as stability_report
 from experiments.lie_signs import load_lies, sign_split
 from sacla_jax.cli import main as cli
 from sacla_jax.core.config import preset
@@ -59,8 +64,9 @@ STD_NOTE = (
 )
 
 
-def grid_config(env: str, steps: int | None):
-    spec = json.loads((HERE / "configs" / f"{env}.json").read_text())
+def grid_config(env: str, steps: int | None, name: str | None = None):
+    """The grid of configs/<name or env>.json, optionally shortened to `steps`."""
+    spec = json.loads((HERE / "configs" / f"{name or env}.json").read_text())
     spec["methods"] = tuple(spec["methods"])
     if steps is not None:
         spec["total_steps"] = steps
@@ -388,6 +394,8 @@ def main(argv=None) -> int:
     parser.add_argument("--report-only", type=Path, default=None, metavar="RUN",
                         help="write the report for an evaluated run directory")
     parser.add_argument("--hardware", default=None, help="hardware line for the report")
+    parser.add_argument("--stability", action="store_true",
+                        help="pendulum: also the structural-V grid and the stability report of both grids")
     parser.add_argument("--train-command", default=None,
                         help="with --report-only: the command that trained and evaluated RUN (recorded)")
     args = parser.parse_args(argv)
@@ -397,24 +405,40 @@ def main(argv=None) -> int:
     device = jax.devices()[0]
     hardware = args.hardware or f"{device.platform} {device.device_kind}"
     results = args.results or HERE / "results" / f"{args.env}.md"
+    if args.stability and args.env != "pendulum":
+        parser.error("--stability: the stability report covers the pendulum (Fetch has no certificate domain)")
     run_dir = args.report_only
     if run_dir is None:
         run_dir = args.out or Path("runs") / f"paper-{args.env}"
-        config = grid_config(args.env, args.steps)
-        resume = (run_dir / "config.json").is_file() and not (run_dir / "summary.json").is_file()
-        if (run_dir / "config.json").is_file():  # continue or report it only if it is this grid
-            saved = json.loads((run_dir / "config.json").read_text())
-            differ = [k for k, v in config.to_dict().items() if json.dumps(saved.get(k)) != json.dumps(v)]
-            if differ:
-                parser.error(f"{run_dir} holds another grid ({differ[0]}: {saved.get(differ[0])!r}, this one "
-                             f"{config.to_dict()[differ[0]]!r}); choose another --out")
-        if not (run_dir / "summary.json").is_file():
-            train(None if resume else config, run_dir, resume=resume)
-        for step in (["evaluate", str(run_dir)], ["plot", str(run_dir)]):
-            if cli(step) != 0:
-                return 1
+        if not _run_grid(parser, grid_config(args.env, args.steps), run_dir, args.stability):
+            return 1
     print(write_report(args.env, Path(run_dir), results, command, hardware, args.train_command))
+    if args.stability:
+        structural = Path(f"{run_dir}-structural")
+        if args.report_only is None and not _run_grid(
+                parser, grid_config(args.env, args.steps, f"{args.env}_structural"), structural, True):
+            return 1
+        out = results.with_name(f"{results.stem}_stability.md")
+        out.write_text(stability_report.report([Path(run_dir), structural], command, hardware,
+                                               out.with_name(f"{out.stem}_figures")))
+        print(f"wrote {out}")
     return 0
+
+
+def _run_grid(parser, config, run_dir: Path, stability: bool) -> bool:
+    """Train `config` into run_dir (resuming an unfinished run of the same grid), then
+    evaluate (with --stability if asked) and plot it; False if a step failed."""
+    resume = (run_dir / "config.json").is_file() and not (run_dir / "summary.json").is_file()
+    if (run_dir / "config.json").is_file():  # continue or report it only if it is this grid
+        saved = json.loads((run_dir / "config.json").read_text())
+        differ = [k for k, v in config.to_dict().items() if json.dumps(saved.get(k)) != json.dumps(v)]
+        if differ:
+            parser.error(f"{run_dir} holds another grid ({differ[0]}: {saved.get(differ[0])!r}, this one "
+                         f"{config.to_dict()[differ[0]]!r}); choose another --out")
+    if not (run_dir / "summary.json").is_file():
+        train(None if resume else config, run_dir, resume=resume)
+    evaluate = ["evaluate", str(run_dir)] + (["--stability"] if stability else [])
+    return all(cli(step) == 0 for step in (evaluate, ["plot", str(run_dir)]))
 
 
 if __name__ == "__main__":

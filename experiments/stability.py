@@ -125,6 +125,59 @@ def difference_lines(rows: list[dict], subset: str = "feasible") -> list[str]:
     return out
 
 
+GOAL_OF_BASIN = 50.0  # % of B the cert method's certified set should cover (feasible points, mean over seeds)
+
+
+def _base_and_options(label: str) -> tuple[str, str]:
+    """'cert:0.5:no-cex [quadratic]' -> ('cert:0.5 [quadratic]', 'no-cex'); ('', '') if not cert."""
+    method, _, form = label.partition(" ")
+    name, _, rest = method.partition(":")
+    if name != "cert":
+        return "", ""
+    beta, _, options = rest.partition(":")
+    return f"cert:{beta} {form}", options
+
+
+def ablation_lines(rows: list[dict], subset: str = "feasible") -> list[str]:
+    """The cert method against each of its variants (same seeds): B, S_cert, S_cert/B, and
+    the variant's B minus the full method's with its standard error; then the goal."""
+    groups = by_label(rows)
+    variants = [(label, *_base_and_options(label)) for label in groups]
+    variants = [(label, base, opt) for label, base, opt in variants if opt and base in groups]
+    bases = sorted({base for label, base, opt in variants} | {lb for lb in groups if _base_and_options(lb)[0] == lb})
+    if not bases:
+        return []
+    keys = (("P_true", "p_true"), ("task", "task_basin"), ("B", "basin"), ("S_cert", "cert"),
+            ("S_cert/B", "cert_of_basin"))
+    lines = []
+    if variants:
+        lines += [f"Each cert variant against the full method on the {subset.replace('_', ' ')} points "
+                  "(mean +- std over seeds; the difference of B with its standard error):", "",
+                  "| method | options | seeds | " + " | ".join(k for k, _ in keys) + " | B minus full |",
+                  "| --- | --- | ---: |" + " ---: |" * (len(keys) + 1)]
+        for base in bases:
+            for label in [base] + [lb for lb, b, _ in variants if b == base]:
+                mine = groups[label]
+                cells = [_cell([r.get(f"stab_{key}_{subset}") for r in mine]) for _, key in keys]
+                if label == base:
+                    diff = "-"
+                else:
+                    diff, se = difference_of_means([r[f"stab_basin_{subset}"] for r in mine],
+                                                   [r[f"stab_basin_{subset}"] for r in groups[base]])
+                    diff = f"{diff:+.1f} +- {se:.1f}"
+                lines.append(f"| {label} | {_base_and_options(label)[1] or 'all on'} | {len(mine)} | "
+                             + " | ".join(cells) + f" | {diff} |")
+        lines.append("")
+    for label in [lb for lb in groups if _base_and_options(lb)[0]]:
+        mine = groups[label]
+        share, _ = _stats([r.get(f"stab_cert_of_basin_{subset}") for r in mine])
+        verdict = "n/a (no basin)" if math.isnan(share) else (
+            f"{share:.1f} %: {'met' if share >= GOAL_OF_BASIN else 'not met'}")
+        where = subset.replace("_", " ")
+        lines.append(f"- Goal S_cert/B >= {GOAL_OF_BASIN:.0f} % ({where} points; seeds with B > 0), {label}: {verdict}")
+    return lines
+
+
 def certificate_lines(rows: list[dict]) -> list[str]:
     certified = [r for r in rows if r.get("certificate")]
     if not certified:
@@ -237,7 +290,11 @@ def report(run_dirs: list[Path], command: str, hardware: str, figures: Path | No
                   *shares_table(rows, subset), ""]
     lines += ["## The one-step sign as a classifier of basin membership (feasible points)", "",
               *classifier_table(rows), "", "## Does the paper's metric track stability?", "", *tau_lines(rows),
-              *difference_lines(rows), "", "## The certificates", "", *certificate_lines(rows), ""]
+              *difference_lines(rows), ""]
+    ablation = ablation_lines(rows)
+    if ablation:
+        lines += ["## The cert method: ablation and goal", "", *ablation, ""]
+    lines += ["## The certificates", "", *certificate_lines(rows), ""]
     if figures is not None:
         lines += ["## Figures", ""]
         for label, mine in by_label(rows).items():

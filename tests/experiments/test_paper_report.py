@@ -102,3 +102,16 @@ def test_rounding_level_note_says_how_many_lvs_are_exact_ties(tmp_path):
     # without roa_points.npz (a report of roa.json alone) the paragraph stays as it was
     (plain,) = [line for line in _rounding_level_note(roa, _true_sign_splits(tmp_path / "none")) if line]
     assert note.startswith(plain) and "exact ties" not in plain
+
+
+def test_the_stability_grid_is_the_papers_methods_and_cert_with_the_structural_v(capsys):
+    import pytest
+
+    from experiments.paper import grid_config, main
+
+    paper, structural = grid_config("pendulum", 1000), grid_config("pendulum", 1000, "pendulum_structural")
+    assert structural.methods == (*paper.methods, "cert:0.5") and structural.nlf_form == "quadratic"
+    assert (structural.seeds, structural.total_steps) == (paper.seeds, 1000)
+    with pytest.raises(SystemExit) as stop:
+        main(["--env", "fetch_reach", "--stability", "--steps", "10"])
+    assert stop.value.code == 2 and "--stability" in capsys.readouterr().err

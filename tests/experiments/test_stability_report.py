@@ -38,3 +38,19 @@ def test_load_refuses_an_evaluation_without_stability(tmp_path):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(SystemExit, match="--stability"):
         stability.load(tmp_path)
+
+
+def test_the_ablation_sets_each_cert_variant_against_the_full_method_and_states_the_goal():
+    rows = [_row("cert:0.5", 0, 40.0, 90.0, cert=30.0), _row("cert:0.5", 1, 60.0, 90.0, cert=30.0),
+            _row("cert:0.5:no-cex", 0, 20.0, 90.0), _row("cert:0.5:no-cex", 1, 30.0, 90.0), *ROWS]
+    for r in rows:
+        r["stab_cert_of_basin_feasible"] = 100.0 * r["stab_cert_feasible"] / r["stab_basin_feasible"]
+    lines = stability.ablation_lines(rows)
+    variant = next(line for line in lines if line.startswith("| cert:0.5:no-cex"))
+    se = math.sqrt(50.0 / 2 + 200.0 / 2)  # var(20, 30) = 50, var(40, 60) = 200
+    assert "| no-cex | 2 |" in variant and variant.endswith(f"| -25.0 +- {se:.1f} |")
+    # S_cert/B of the full method: 75 and 50 -> 62.5 >= 50; the variant certifies nothing
+    goals = [line for line in lines if line.startswith("- Goal")]
+    assert "cert:0.5 [quadratic]: 62.5 %: met" in goals[0]
+    assert "cert:0.5:no-cex [quadratic]: 0.0 %: not met" in goals[1]
+    assert not stability.ablation_lines(ROWS)  # no cert method, no section

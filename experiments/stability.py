@@ -268,13 +268,15 @@ def _theta_major(points) -> bool:
     return bool(points[0, 1] == points[1, 1])
 
 
-def report(run_dirs: list[Path], command: str, hardware: str, figures: Path | None) -> str:
+def report(run_dirs: list[Path], command: str, hardware: str, figures: Path | None,
+           methods: tuple[str, ...] = ()) -> str:
+    """The report over run_dirs; `methods` (labels as in runs.json) keeps only those runs."""
     rows, per_dir = [], []
     for d in run_dirs:
         mine, arrays, roa = load(d)
-        for i, r in enumerate(mine):
+        for i, r in enumerate(mine):  # the row of the run in this directory's point arrays
             r["index"], r["dir"] = i, len(per_dir)
-        rows += mine
+        rows += [r for r in mine if not methods or r["method"] in methods]
         per_dir.append((d, arrays, roa))
     env, step = per_dir[0][2]["env"], per_dir[0][2]["step"]
     lines = [f"# Stability of the trained policies: {env}, step {step}", "",
@@ -312,8 +314,10 @@ def main(argv=None) -> int:
     p.add_argument("--figures", type=Path, default=None, help="folder for the per-method figures (beside --out)")
     p.add_argument("--command", default="(not given)")
     p.add_argument("--hardware", default="(not given)")
+    p.add_argument("--methods", default="", help="comma-separated method labels to keep (default: all runs)")
     args = p.parse_args(argv)
-    text = report(args.run_dirs, args.command, args.hardware, args.figures)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    text = report(args.run_dirs, args.command, args.hardware, args.figures, methods)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(f"wrote {args.out}", file=sys.stderr)

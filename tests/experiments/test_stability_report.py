@@ -54,3 +54,17 @@ def test_the_ablation_sets_each_cert_variant_against_the_full_method_and_states_
     assert "cert:0.5 [quadratic]: 62.5 %: met" in goals[0]
     assert "cert:0.5:no-cex [quadratic]: 0.0 %: not met" in goals[1]
     assert not stability.ablation_lines(ROWS)  # no cert method, no section
+
+
+def test_the_report_keeps_only_the_methods_asked_for(tmp_path):
+    import json
+
+    import numpy as np
+
+    runs = [{"method": m, "seed": 0, "run": i, "stab_basin_feasible": b, "stab_p_wm_sample_feasible": 50.0}
+            for i, (m, b) in enumerate((("sac", 10.0), ("cert:0.5", 20.0)))]
+    (tmp_path / "roa.json").write_text(json.dumps({"env": "pendulum", "step": 10, "runs": runs}))
+    (tmp_path / "config.json").write_text(json.dumps({"nlf_form": "quadratic"}))
+    np.savez(tmp_path / "roa_points.npz", points=np.zeros((4, 4)))
+    text = stability.report([tmp_path], "cmd", "hw", None, methods=("cert:0.5",))
+    assert "| cert:0.5 [quadratic] | 1 |" in text and "| sac [quadratic]" not in text

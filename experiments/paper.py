@@ -418,6 +418,9 @@ def main(argv=None) -> int:
         if args.report_only is None and not _run_grid(
                 parser, grid_config(args.env, args.steps, f"{args.env}_structural"), structural, True):
             return 1
+        for d in (Path(run_dir), structural):
+            if not (d / "roa_points.npz").is_file():
+                parser.error(f"--stability: {d} has no stability evaluation (sacla-jax evaluate {d} --stability)")
         out = results.with_name(f"{results.stem}_stability.md")
         out.write_text(stability_report.report([Path(run_dir), structural], command, hardware,
                                                out.with_name(f"{out.stem}_figures")))

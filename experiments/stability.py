@@ -142,9 +142,9 @@ def ablation_lines(rows: list[dict], subset: str = "feasible") -> list[str]:
     """The cert method against each of its variants (same seeds): B, S_cert, S_cert/B, and
     the variant's B minus the full method's with its standard error; then the goal."""
     groups = by_label(rows)
-    variants = [(label, *_base_and_options(label)) for label in groups]
-    variants = [(label, base, opt) for label, base, opt in variants if opt and base in groups]
-    bases = sorted({base for label, base, opt in variants} | {lb for lb in groups if _base_and_options(lb)[0] == lb})
+    bases = [lb for lb in groups if _base_and_options(lb)[0] == lb]  # the full cert methods
+    variants = [(lb, *_base_and_options(lb)) for lb in groups]
+    variants = [(lb, base, opt) for lb, base, opt in variants if opt and base in bases]
     if not bases:
         return []
     keys = (("P_true", "p_true"), ("task", "task_basin"), ("B", "basin"), ("S_cert", "cert"),

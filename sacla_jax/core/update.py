@@ -203,10 +203,9 @@ class _CertBatch(NamedTuple):
 
 def _settle_penalty(nets: Networks, nlf_params, batch: Transition, equilibrium, hp: RunHyperparams):
     """certificate_loss.settle_penalty on the replayed transitions, with V_set(x) = V(x, g(x))
-    on both sides, as the certificate measures it."""
-    v_fn = _v_fn(nets, nlf_params)
-    v_x = v_fn(batch.obs, equilibrium(batch.obs))
-    v_next = v_fn(batch.next_obs, equilibrium(batch.next_obs))
+    on both sides, as the certificate measures it; one NLF forward over [x; x']."""
+    rows = jnp.concatenate([batch.obs, batch.next_obs])
+    v_x, v_next = jnp.split(_v_fn(nets, nlf_params)(rows, equilibrium(rows)), 2)
     return certificate_loss.settle_penalty(v_x, v_next, hp.kappa)
 
 

@@ -1,0 +1,157 @@
+"""The rest-point reference's pure parts against closed forms: the discrete Lyapunov equation, the exact
+gradient intervals of a quadratic, and the rest point of affine maps (the env-level case is in
+test_certificate.py, beside the LQR it shares a compiled step with)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sacla_jax.eval import rest_point as RP
+
+
+def test_discrete_lyapunov_diagonal_closed_form():
+    a = np.diag([0.5, -0.8, 0.1])
+    p = RP.discrete_lyapunov(a, np.eye(3))
+    np.testing.assert_allclose(p, np.diag(1.0 / (1.0 - np.diag(a) ** 2)), rtol=1e-12)
+
+
+def test_discrete_lyapunov_solves_the_equation_and_is_positive():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 4))
+    a *= 0.95 / np.abs(np.linalg.eigvals(a)).max()
+    q = np.diag([1.0, 4.0, 0.25, 2.0])
+    p = RP.discrete_lyapunov(a, q)
+    np.testing.assert_allclose(a.T @ p @ a - p, -q, atol=1e-9)
+    np.testing.assert_array_equal(p, p.T)
+    assert np.linalg.eigvalsh(p).min() > 0
+    # the quadratic falls by x^T Q x along the linear map: the property the certificate uses
+    x = rng.normal(size=(100, 4))
+    v = np.einsum("ni,ij,nj->n", x, p, x)
+    v_next = np.einsum("ni,ij,nj->n", x @ a.T, p, x @ a.T)
+    np.testing.assert_allclose(v_next - v, -np.einsum("ni,ij,nj->n", x, q, x), rtol=1e-9, atol=1e-9)
+
+
+def test_discrete_lyapunov_rejects_an_unstable_map():
+    with pytest.raises(ValueError, match="spectral radius of A is 1.1"):
+        RP.discrete_lyapunov(np.diag([0.5, 1.1]), np.eye(2))
+
+
+def test_quadratic_gradient_interval_holds_the_gradients_of_the_box_and_is_tight():
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(3, 3))
+    params = RP.QuadraticParams(jnp.asarray(m @ m.T), jnp.asarray(rng.normal(size=3)))
+    mid, half = rng.normal(size=(50, 3)), rng.uniform(0.01, 0.5, (50, 3))
+    with jax.enable_x64(True):
+        p64 = RP.QuadraticParams(jnp.asarray(params.p, jnp.float64), jnp.asarray(params.centre, jnp.float64))
+        g_lo, g_hi = map(np.asarray, RP.QuadraticGradInterval()(jnp.asarray(mid - half), jnp.asarray(mid + half), p64))
+        grad = jax.vmap(jax.grad(lambda x: RP.QuadraticV()(x[None], p64)[0]))
+        for _ in range(20):
+            x = mid + half * rng.uniform(-1, 1, mid.shape)
+            g = np.asarray(grad(jnp.asarray(x)))
+            assert np.all((g >= g_lo) & (g <= g_hi))
+        # at the box's corners the sign pattern of |P| is attained axis by axis: the interval is exact
+        corner = mid + half * np.sign(np.asarray(params.p))[0]
+        g0 = np.asarray(grad(jnp.asarray(corner)))[:, 0]
+        np.testing.assert_allclose(g0, g_hi[:, 0], rtol=1e-9, atol=1e-9)
+
+
+def test_rest_point_of_an_affine_contraction():
+    a = np.array([[0.9, 0.2], [-0.1, 0.7]])
+    b = np.array([0.3, -0.2])
+    rest = RP.find_rest_point(lambda x: x @ a.T + b, np.zeros(2), steps=5)
+    np.testing.assert_allclose(rest.x, np.linalg.solve(np.eye(2) - a, b), atol=1e-9)
+    np.testing.assert_allclose(rest.jacobian, a, atol=1e-8)
+    assert rest.settled and rest.spectral_radius == pytest.approx(np.abs(np.linalg.eigvals(a)).max())
+
+
+def test_a_drift_has_no_rest_point():
+    rest = RP.find_rest_point(lambda x: x + np.array([0.01, 0.0]), np.zeros(2), steps=5)
+    assert not rest.settled and rest.residual == pytest.approx(0.01)
+
+
+def test_lqr_gain_scalar_closed_form():
+    # x' = a x + b u, cost q x^2 + r u^2: p solves p = q + a^2 p r / (r + b^2 p), k = a b p / (r + b^2 p)
+    a, b, q, r = 1.2, 0.5, 1.0, 2.0
+    c2 = b * b
+    p = ((q * c2 + r * (a * a - 1)) + np.sqrt((q * c2 + r * (a * a - 1)) ** 2 + 4 * c2 * q * r)) / (2 * c2)
+    k = RP.lqr_gain([[a]], [[b]], [[q]], [[r]])
+    np.testing.assert_allclose(k, [[a * b * p / (r + c2 * p)]], rtol=1e-9)
+    assert abs(a - b * k[0, 0]) < 1  # the closed loop is stable although a > 1
+
+
+def test_level_upper_bound_finds_the_lowest_failing_sample():
+    # x' = 0.5 x inside |x| < 1, x' = x beyond: V = x^2 decreases only inside, so no level above 1 holds
+    step = lambda x: np.where(np.abs(x) < 1.0, 0.5 * x, x)  # noqa: E731
+    v = lambda x: np.sum(x**2, -1)  # noqa: E731
+    x = np.linspace(-2, 2, 401)[:, None]
+    c_up, x_up = RP.level_upper_bound(step, v, np.array([-2.0]), np.array([2.0]), 0.0, x)
+    assert c_up == pytest.approx(1.0) and abs(x_up[0]) == pytest.approx(1.0)
+    # a hole above the failing samples' V leaves nothing to fail; an image leaving D fails too
+    assert RP.level_upper_bound(step, v, np.array([-2.0]), np.array([2.0]), 4.0, x)[0] == np.inf
+    flip = lambda x: -0.9 * x  # noqa: E731  (V falls, but from x > 1/0.9 the step leaves D = [-1, 2])
+    c_out, _ = RP.level_upper_bound(flip, v, np.array([-1.0]), np.array([2.0]), 0.0, np.linspace(-1, 2, 301)[:, None])
+    assert c_out == pytest.approx(1.12**2)
+
+
+# ----------------------------------------------------------------------------- on the MJX pendulum
+
+
+@pytest.fixture(scope="module")
+def pendulum_lqr(pendulum):
+    """The env's linearisation at the upright state and a full-state LQR of it (Q by D's half widths)."""
+    from sacla_jax.eval import certificate as CE
+
+    a, b = RP.linearise(pendulum)
+    lo, hi = CE.domain(CE.describe(pendulum))
+    return a, b, RP.lqr_gain(a, b, np.diag(1.0 / (0.5 * (hi - lo)) ** 2), np.eye(1))
+
+
+def test_linearisation_has_the_step_s_kinematics(pendulum, pendulum_lqr):
+    a, b, _ = pendulum_lqr
+    dt = pendulum.dt
+    assert a[0, 2] == pytest.approx(dt, rel=0.05) and a[1, 3] == pytest.approx(dt, rel=0.05)  # x += dt x_dot
+    assert a[0, 0] == pytest.approx(1.0, abs=1e-3) and np.all(np.abs(a[1:, 0]) < 1e-3)  # the cart's place is free
+    assert a[1, 1] > 1.0  # the upright pole falls
+    assert b[2, 0] > 0 > b[3, 0]  # a push right speeds the cart and tips the pole back
+    assert np.abs(np.linalg.eigvals(a)).max() > 1.0
+
+
+def test_rest_point_of_a_biased_lqr_and_its_quadratic(pendulum, pendulum_lqr):
+    """clip(bias - K x): at rest the velocities and the action are 0, and the pole balances where its centre
+    of mass is above the hinge: the asset's pole runs from (0, 0, 0) to (0.001, 0, 0.6), so |theta*| =
+    atan(0.001 / 0.6) (not 0), and the action 0 = bias - K_x x* - K_theta theta* places the cart."""
+    from sacla_jax.eval import certificate as CE
+
+    a, b, k = pendulum_lqr
+    params = RP.linear_policy_params(k, [0.1])
+    step = CE.closed_loop(pendulum, RP.LinearPolicy(), params, 16)
+    rest = RP.find_rest_point(step, np.zeros(4))
+    assert rest.settled
+    theta = rest.x[1]
+    assert abs(theta) == pytest.approx(np.arctan(0.001 / 0.6), rel=1e-2)
+    np.testing.assert_allclose(rest.x, [(0.1 - k[0, 1] * theta) / k[0, 0], theta, 0.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(rest.jacobian, a - b @ k, atol=5e-3)  # unsaturated: the linear closed loop
+    assert rest.spectral_radius < 1.0
+    desc = CE.describe(pendulum)
+    lo, hi = CE.domain(desc)
+    p = RP.discrete_lyapunov(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2))
+    qp = RP.QuadraticParams(jnp.asarray(p), jnp.asarray(rest.x))
+    hole = RP.rest_hole_level(qp, desc)
+    samples = rest.x + np.random.default_rng(0).normal(size=(2048, 4)) * 0.02
+    c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(qp, x), lo, hi, hole, samples)
+    assert c_up > 2 * hole  # near x* the smooth controller contracts V_rest beyond the tolerance box
+
+
+def test_a_policy_blind_to_the_cart_has_no_rest_point_in_the_domain(pendulum, pendulum_lqr):
+    """Without the cart gains the pole falls: the closed loop comes to rest on the stops (hinge and rail),
+    outside D, and no certificate is attempted."""
+    from sacla_jax.eval import certificate as CE
+
+    _, _, k = pendulum_lqr
+    blind = RP.linear_policy_params(k * np.array([[0.0, 1.0, 0.0, 1.0]]))
+    res = RP.certify_rest_point(pendulum, RP.LinearPolicy(), blind,
+                                points=np.zeros((3, 4)), settings=CE.Settings(batch_size=16))
+    assert res.c_cert == 0.0 and res.certificate is None
+    assert res.reason == "the rest point lies outside D"
+    assert res.rest.x[1] == pytest.approx(np.pi / 2, abs=0.01) and abs(res.rest.x[0]) > 0.9

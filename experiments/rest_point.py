@@ -1,0 +1,234 @@
+"""Where the certificate falls short: the learned V_set, the policy's rest point, and an LQR reference.
+
+    python -m experiments.rest_point RUN_DIR [RUN_DIR ...] --out REPORT.md [--methods sacla:0.5,...]
+        [--lqr] [--samples 100000] [--command "..."] [--hardware "..."]
+
+Each RUN_DIR is a trained, exported run directory evaluated with `sacla-jax evaluate --stability`
+(roa.json, roa_points.npz). Per run, on the pendulum's closed loop F (the true MJX step):
+- the learned V_set: its hole level and the witness level of its certificate search (the lowest V_set at a
+  grid centre where dV >= 0): no certificate of that V can reach above the witness;
+- the policy's rest point x* (F(x*) = x*), the spectral radius of dF/dx there on all axes and on the
+  regulated block alone (> 1: the pole is held up only through the cart, which V_set ignores);
+- V_rest = (x - x*)^T P (x - x*) from the discrete Lyapunov equation at x* (eval/rest_point.py): its
+  certified share S_rest, and c_up / c_hole, c_up the lowest V_rest above the hole at a sample of D where a
+  true step does not lower it (an upper bound of any certificate of V_rest).
+--lqr adds a full-state LQR of the env's linearisation (Q = diag(1 / w^2), w D's half widths, R = 1) as
+the reference of a smooth controller, with its own basin rollouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from sacla_jax.core.update import make_networks
+from sacla_jax.eval import basin
+from sacla_jax.eval import certificate as CE
+from sacla_jax.eval import rest_point as RP
+from sacla_jax.rundir.export import read_export
+
+FEASIBLE = "feasible"
+
+
+def _samples(rng, lo, hi, centre, n: int) -> np.ndarray:
+    """n uniform points of D and n from a cloud around `centre` (a tenth of D's half widths)."""
+    cloud = centre + rng.normal(size=(n, len(lo))) * 0.1 * (hi - lo) / 2
+    return np.concatenate([rng.uniform(lo, hi, (n, len(lo))), cloud])
+
+
+def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -> dict:
+    """The rest-point numbers of one closed loop (module docstring)."""
+    desc = CE.describe(env)
+    start = time.perf_counter()
+    res = RP.certify_rest_point(env, policy, policy_params, points=points, masks=subsets)
+    reg = np.flatnonzero(desc.regulated)
+    row = {"rest_point": res.rest.x.tolist(), "settled": res.rest.settled, "rho": res.rest.spectral_radius,
+           "rho_regulated": float(np.abs(np.linalg.eigvals(res.rest.jacobian[np.ix_(reg, reg)])).max()),
+           "reason": res.reason, "c_rest": res.c_cert, "hole_rest": res.hole_level,
+           "s_rest": res.shares.get(FEASIBLE, math.nan), "c_up_rest": math.nan}
+    if np.all(np.isfinite(res.p)):
+        params = RP.QuadraticParams(jnp.asarray(res.p), jnp.asarray(res.rest.x))
+        step = CE.closed_loop(env, policy, policy_params, 4096)
+        c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(params, x), res.lo, res.hi,
+                                       res.hole_level, _samples(rng, res.lo, res.hi, res.rest.x, n_samples))
+        row["c_up_rest"] = c_up
+        row["s_up_rest"] = float((RP.quadratic_values(params, points) < c_up)[subsets[FEASIBLE]].mean())
+    row["seconds"] = time.perf_counter() - start
+    return row
+
+
+def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> list[dict]:
+    """One row per run of an evaluated run directory (its learned V_set from roa.json, its policy here)."""
+    config, runs, tree, _ = read_export(run_dir / "export")
+    env = envs.make(config.env)
+    nets = make_networks(config, env.observation_size, env.action_size)
+    roa = json.loads((run_dir / "roa.json").read_text())
+    certs = {(c["method"], c["seed"]): c for c in roa.get("certificates", [])}
+    with np.load(run_dir / "roa_points.npz") as npz:
+        points, converged = npz["points"], npz["basin_converged"]
+        subsets = {k[len("subset_"):]: npz[k] for k in npz.files if k.startswith("subset_") and k != "subset_all"}
+    rows, rng = [], np.random.default_rng(0)
+    for r, meta in enumerate(runs):
+        if methods and meta["method"] not in methods:
+            continue
+        params = jax.tree_util.tree_map(lambda a, r=r: a[r], tree)
+        cert = certs.get((meta["method"], meta["seed"]), {})
+        row = {"method": meta["method"], "seed": meta["seed"], "form": config.nlf_form,
+               "basin": float(converged[r][subsets[FEASIBLE]].mean()),
+               "s_cert": cert.get("shares", {}).get(FEASIBLE, math.nan),
+               "hole_vset": cert.get("hole_level", math.nan),
+               "witness_vset": cert.get("counts", {}).get("witness_level", math.nan),
+               **rest_row(env, CE.ActorPolicy(nets.actor), params["actor"], points, subsets, rng, n_samples)}
+        log(f"{meta['method']} seed {meta['seed']}: rest {np.round(row['rest_point'], 4).tolist()} "
+            f"rho {row['rho']:.3f} (regulated {row['rho_regulated']:.3f}), S_rest {row['s_rest']:.3f}, "
+            f"c_up/c_hole {row['c_up_rest'] / row['hole_rest'] if row['hole_rest'] else math.nan:.3f}, "
+            f"B {row['basin']:.3f}, {row['seconds']:.0f} s")
+        rows.append(row)
+    return rows
+
+
+def lqr_row(env_name: str, n_samples: int, log) -> dict:
+    """The full-state LQR reference: its gain, basin on the env's basin points and rest-point numbers."""
+    env = envs.make(env_name)
+    desc = CE.describe(env)
+    lo, hi = CE.domain(desc)
+    a, b = RP.linearise(env)
+    k = RP.lqr_gain(a, b, np.diag(1.0 / (0.5 * (hi - lo)) ** 2), np.eye(b.shape[1]))
+    params = RP.linear_policy_params(k)
+    ps = basin.basin_points(env)
+    points = np.asarray(ps.points)
+    subsets = {name: np.asarray(m) for name, m in env.point_subsets(points).items()}
+    per_point = basin.rollout_basin(env, basin.start_states(env, points), lambda x: RP.LinearPolicy()(params, x),
+                                    lambda x: jnp.zeros(x.shape[0]))
+    row = {"method": "LQR (reference)", "seed": "-", "form": "-", "gain": k.tolist(),
+           "basin": float(np.asarray(per_point["converged"])[subsets[FEASIBLE]].mean()),
+           "s_cert": math.nan, "hole_vset": math.nan, "witness_vset": math.nan,
+           **rest_row(env, RP.LinearPolicy(), params, points, subsets, np.random.default_rng(0), n_samples)}
+    log(f"LQR: K {np.round(k, 3).tolist()}, B {row['basin']:.3f}, S_rest {row['s_rest']:.3f}, "
+        f"c_up/c_hole {row['c_up_rest'] / row['hole_rest']:.3f}")
+    return row
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _ratio(num, den) -> str:
+    return "n/a" if not (np.isfinite(num) and np.isfinite(den) and den > 0) else f"{num / den:.3f}"
+
+
+def _upright(row) -> bool:
+    """A rest point inside D (not the pole resting on the hinge's stop, nor the cart on the rail's)."""
+    return bool(row["settled"]) and row["reason"] != "the rest point lies outside D"
+
+
+def _rest_cell(row) -> str:
+    if not row["settled"]:
+        return "none"
+    return "on the stops" if not _upright(row) else f"{row['rest_point'][0]:+.3f}"
+
+
+def summary_lines(rows: list[dict]) -> list[str]:
+    learned = [r for r in rows if r["seed"] != "-"]
+    lines = []
+    if learned:
+        w = np.array([r["witness_vset"] / r["hole_vset"] for r in learned])
+        upright = [r for r in learned if _upright(r)]
+        stable = [r for r in upright if r["rho"] < 1]
+        settling = [r for r in learned if r["basin"] > 0]
+        c_up = [r["c_up_rest"] / r["hole_rest"] for r in stable]
+        s_up = [r.get("s_up_rest", math.nan) for r in stable]
+        lines += [
+            f"- Learned V_set: the witness lies within 1 % of the hole level in {int((w <= 1.01).sum())} of "
+            f"{len(learned)} runs (largest ratio {w.max():.3f}): a true one-step increase of V_set just "
+            "outside the hole, so no certificate of these V, however fine or tight, reaches beyond it.",
+            f"- Rest points: {len(upright)} of {len(learned)} policies come to rest upright inside D, "
+            f"{len(stable)} of them linearly stable; the pole's block (theta, theta_dot) alone is unstable "
+            f"(rho_reg > 1) at {sum(r['rho_regulated'] > 1 for r in upright)} of the {len(upright)}: the "
+            "pole is held up through the cart, which V_set ignores.",
+            f"- {sum(r not in stable for r in settling)} of the {len(settling)} policies with B > 0 have no "
+            "stable rest point: they settle into the tolerance box by chattering, not by a contraction.",
+        ]
+        if stable:
+            lines.append(f"- V_rest at the {len(stable)} stable rest points: c_up/hole {min(c_up):.4f} to "
+                         f"{max(c_up):.4f}, S_up at most {100 * np.nanmax(s_up):.1f} %: no quadratic about the "
+                         "rest point decreases beyond the tolerance box either.")
+    for r in rows:
+        if r["seed"] == "-":
+            ratio = _ratio(r["c_up_rest"], r["hole_rest"])
+            lines.append(f"- {r['method']}: B {_pct(r['basin'])} %, c_up/hole {ratio}, "
+                         f"S_up {_pct(r.get('s_up_rest', math.nan))} %, S_rest {_pct(r['s_rest'])} % (gain K "
+                         f"{np.round(r['gain'], 3).tolist()}): a smooth controller contracts V_rest beyond the "
+                         "hole, but the largest such quadratic set inside D holds a small part of its basin.")
+    return lines
+
+
+def report(rows: list[dict], command: str, hardware: str) -> str:
+    lines = ["# Where the certificate falls short: learned V_set, rest point, LQR reference", "",
+             "Per run, on the true MJX closed loop; shares in % of the feasible points (|theta| <= pi/2) of the "
+             "71 x 71 slice. witness/hole: the lowest learned V_set at a certificate grid centre where one true "
+             "step does not lower it, over its hole level: at <= 1 no certificate of that V reaches beyond the "
+             "hole. rest point: the cart's place at x* (F(x*) = x*), none when the rollout from 0 does not come "
+             "to rest; rho, rho_reg: spectral radius of dF/dx at x*, on all axes and on (theta, theta_dot) "
+             "alone. S_rest: the certified share of V_rest, the discrete-Lyapunov quadratic at x*; c_up/hole: "
+             "the witness bound for V_rest from a sample of D, S_up the share below c_up (an upper bound of "
+             "S_rest). experiments/rest_point.py says how each is computed.", "",
+             f"Command: `{command}`", "", f"Hardware: {hardware}", "", "## Summary", "", *summary_lines(rows), "",
+             "## Per run", "",
+             "| method | seed | B | S_cert | witness/hole (V_set) | rest point (cart) | rho | rho_reg | S_rest | "
+             "c_up/hole (V_rest) | S_up |", "| --- |" + " ---: |" * 10]
+    for r in rows:
+        at_rest = _upright(r)
+        rho = f"{r['rho']:.3f}" if at_rest else "-"
+        rho_reg = f"{r['rho_regulated']:.3f}" if at_rest else "-"
+        lines.append(f"| {r['method']} | {r['seed']} | {_pct(r['basin'])} | {_pct(r['s_cert'])} | "
+                     f"{_ratio(r['witness_vset'], r['hole_vset'])} | {_rest_cell(r)} | {rho} | {rho_reg} | "
+                     f"{_pct(r['s_rest'])} | {_ratio(r['c_up_rest'], r['hole_rest'])} | "
+                     f"{_pct(r.get('s_up_rest', math.nan))} |")
+    return "\n".join(lines + [""])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.rest_point", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dirs", nargs="*", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="the report (markdown); a .json of the rows beside it")
+    p.add_argument("--methods", default="", help="comma-separated method labels to keep (default: all)")
+    p.add_argument("--lqr", action="store_true", help="add the full-state LQR reference of the pendulum")
+    p.add_argument("--samples", type=int, default=100_000, help="sample points of D per part (uniform, cloud)")
+    p.add_argument("--rows", type=Path, default=None, help="re-render a report from its .json rows (no runs)")
+    p.add_argument("--command", default="(not given)")
+    p.add_argument("--hardware", default="(not given)")
+    args = p.parse_args(argv)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    if args.rows is not None:
+        rows = json.loads(args.rows.read_text())
+        args.out.write_text(report(rows, args.command, args.hardware))
+        log(f"wrote {args.out}")
+        return 0
+    rows = [row for d in args.run_dirs for row in run_rows(d, methods, args.samples, log)]
+    if args.lqr:
+        rows.append(lqr_row("pendulum", args.samples, log))
+    if not rows:
+        raise SystemExit("rest_point: no runs (give RUN_DIRs or --lqr)")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(report(rows, args.command, args.hardware))
+    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
+    log(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

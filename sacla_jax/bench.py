@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import envs
 from sacla_jax import settings
 from sacla_jax.core.buffer import buffer_sample
-from sacla_jax.core.config import SAC_DTYPES, preset
+from sacla_jax.core.config import SAC_DTYPES, ConfigError, preset
 from sacla_jax.core.trainer import make_train, run_keys
 
 
@@ -108,18 +108,23 @@ def update_flops(trainer, state) -> float:
 
 
 def bench_config(name: str, num_runs: int, chunk: int, chunks: int, capacity: int = 0, sac_dtype: str = "float32",
-                 runs_block: int = -1):
-    """The config of one bench row: the paper's four methods when num_runs is a multiple of
-    4, else SACLA(0.5) seeds. The replay buffer has the capacity of a full-length run of the
-    env's preset (capacity 0), as in training: XLA's handling of the buffer arrays costs
-    time in proportion to their size."""
-    seeds = max(1, num_runs // 4) if num_runs % 4 == 0 else num_runs
-    methods = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5") if num_runs % 4 == 0 else ("sacla:0.5",)
+                 runs_block: int = -1, methods: tuple[str, ...] = (), nlf_form: str = "abs"):
+    """The config of one bench row: `methods` x num_runs / len(methods) seeds when given; else the
+    paper's four methods when num_runs is a multiple of 4, else SACLA(0.5) seeds. The replay
+    buffer has the capacity of a full-length run of the env's preset (capacity 0), as in
+    training: XLA's handling of the buffer arrays costs time in proportion to their size."""
+    if methods:
+        if num_runs % len(methods):
+            raise ConfigError(f"--runs: {num_runs} runs do not split evenly over the {len(methods)} --methods")
+        seeds = num_runs // len(methods)
+    else:
+        seeds = max(1, num_runs // 4) if num_runs % 4 == 0 else num_runs
+        methods = ("sac", "sacla:0.5", "sacla:1", "polyc:0.5") if num_runs % 4 == 0 else ("sacla:0.5",)
     full = preset(name)
     capacity = capacity or full.buffer_capacity
     steps = max(full.total_steps, capacity, chunk * (chunks + 2))
-    return preset(name, methods=methods, seeds=seeds, total_steps=steps, buffer_size=capacity, sac_dtype=sac_dtype,
-                  runs_block=runs_block)
+    return preset(name, methods=tuple(methods), seeds=seeds, total_steps=steps, buffer_size=capacity,
+                  sac_dtype=sac_dtype, runs_block=runs_block, nlf_form=nlf_form)
 
 
 def chunk_spread(times) -> float:
@@ -133,9 +138,10 @@ SPREAD_WARN = 0.5  # above this the bench says to repeat the row (quiet 2-core C
 
 
 def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: float, capacity: int = 0,
-                   sac_dtype: str = "float32", runs_block: int = -1) -> dict:
+                   sac_dtype: str = "float32", runs_block: int = -1, methods: tuple[str, ...] = (),
+                   nlf_form: str = "abs") -> dict:
     """One row: full training-step throughput of `num_runs` runs (see bench_config)."""
-    config = bench_config(name, num_runs, chunk, chunks, capacity, sac_dtype, runs_block)
+    config = bench_config(name, num_runs, chunk, chunks, capacity, sac_dtype, runs_block, methods, nlf_form)
     trainer = make_train(config)
     state = trainer.init(run_keys(config))
     t0 = time.perf_counter()
@@ -180,6 +186,9 @@ def bench_training(name: str, num_runs: int, chunk: int, chunks: int, peak: floa
         "sac_dtype": sac_dtype,
         "compiler_options": dict(trainer.compiler_options),
         "runs_block": trainer.runs_block,
+        "methods": list(config.methods),
+        "seeds": config.seeds,
+        "nlf_form": config.nlf_form,
     }
 
 
@@ -228,8 +237,18 @@ def _parser() -> argparse.ArgumentParser:
         help="config runs_block: runs per compiled block (0: one program over all runs; -1, the default: "
              "1 on a CPU, else 0)",
     )
+    parser.add_argument(
+        "--methods", default="",
+        help="comma-separated methods of every training row, e.g. cert:0.5 (default: the paper's four when the "
+             "run count is a multiple of 4, else sacla:0.5); the runs split evenly over them",
+    )
+    parser.add_argument("--nlf-form", default="abs", choices=("abs", "quadratic"), help="config nlf_form")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     return parser
+
+
+def _method_list(text: str) -> tuple[str, ...]:
+    return tuple(m.strip() for m in text.split(",") if m.strip())
 
 
 def _env_rows(names: list[str], batches: tuple[int, ...]) -> list[dict]:
@@ -251,7 +270,7 @@ def _train_rows(names: list[str], args, peak: float) -> list[dict]:
     for name in names:
         for num_runs in args.runs:
             row = bench_training(name, num_runs, args.chunk, args.chunks, peak, args.capacity, args.sac_dtype,
-                                 args.runs_block)
+                                 args.runs_block, _method_list(args.methods), args.nlf_form)
             rows.append(row)
             print(f"| {name} | {num_runs} | {row['devices']} | {row['runs_block'] or 'all'} | "
                   f"{row['run_steps_per_s']:,.0f} | "
@@ -264,6 +283,8 @@ def _train_rows(names: list[str], args, peak: float) -> list[dict]:
         if row["chunk_spread"] > SPREAD_WARN:
             print(f"- {row['env']}, {row['runs']} runs: the timed chunks spread {row['chunk_spread']:.0%} "
                   "(slowest - fastest, of the median): something disturbed it partway; repeat the row")
+        print(f"- {row['env']}, {row['runs']} runs: {', '.join(row['methods'])} x {row['seeds']} seed(s), "
+              f"nlf_form {row['nlf_form']}")
         if row["compiler_options"]:
             print(f"- {row['env']}, {row['runs']} runs: XLA options {row['compiler_options']} (sacla_jax/settings.py)")
     return rows

@@ -71,3 +71,11 @@ def test_good_counts_parse():
 
     args = _parser().parse_args(["--runs", "1, 20,320", "--chunks", "3"])
     assert args.runs == (1, 20, 320) and args.chunks == 3 and args.env_batches == (1, 16, 64, 256)
+
+
+def test_methods_row_splits_the_runs_over_them():
+    config = bench_config("pendulum", 4, chunk=200, chunks=3, methods=("cert:0.5", "sacla:0.5"), nlf_form="quadratic")
+    assert config.methods == ("cert:0.5", "sacla:0.5") and config.seeds == 2 and config.num_runs == 4
+    assert config.nlf_form == "quadratic"
+    with pytest.raises(ConfigError, match="--methods"):
+        bench_config("pendulum", 3, chunk=200, chunks=3, methods=("cert:0.5", "sac"))

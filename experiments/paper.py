@@ -9,7 +9,9 @@ Writes experiments/results/<env>.md: our ROA % by all three estimators beside th
 numbers, with the hardware, the wall time and the exact command. With --stability (pendulum)
 it also trains the structural-V grid (configs/pendulum_structural.json: the paper's methods
 and cert:0.5), evaluates both grids with `evaluate --stability` and writes
-experiments/results/<env>_stability.md (experiments/stability.py) with its figures.
+experiments/results/<env>_stability.md (experiments/stability.py) with its figures, and
+experiments/results/<env>_rest_point.md (experiments/rest_point.py: where the structural
+grid's certificates fall short, with the LQR reference).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import jax
 from PIL import Image
 
 import sacla_jax
+from experiments import rest_point as rest_point_report
 from experiments import stability as stability_report
 from experiments.lie_signs import load_lies, sign_split
 from sacla_jax.cli import main as cli
@@ -425,6 +428,12 @@ def main(argv=None) -> int:
         out.write_text(stability_report.report([Path(run_dir), structural], command, hardware,
                                                out.with_name(f"{out.stem}_figures")))
         print(f"wrote {out}")
+        rest = results.with_name(f"{results.stem}_rest_point.md")
+        rows = rest_point_report.run_rows(structural, (), 100_000, print) + [
+            rest_point_report.lqr_row(args.env, 100_000, print)]
+        rest.write_text(rest_point_report.report(rows, command, hardware))
+        rest.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
+        print(f"wrote {rest}")
     return 0
 
 

@@ -30,11 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from sacla_jax.core.update import make_networks
 from sacla_jax.eval import basin
 from sacla_jax.eval import certificate as CE
 from sacla_jax.eval import rest_point as RP
-from sacla_jax.rundir.export import read_export
+from sacla_jax.rundir.export import load_run_params
 
 FEASIBLE = "feasible"
 
@@ -67,10 +66,10 @@ def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -
 
 
 def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> list[dict]:
-    """One row per run of an evaluated run directory (its learned V_set from roa.json, its policy here)."""
-    config, runs, tree, _ = read_export(run_dir / "export")
-    env = envs.make(config.env)
-    nets = make_networks(config, env.observation_size, env.action_size)
+    """One row per run of an evaluated run directory (its learned V_set from roa.json, its policy here,
+    from the checkpoints or, where there are none, the export)."""
+    config, trainer, all_params, _ = load_run_params(run_dir)
+    env, nets, runs = trainer.env.unwrapped, trainer.nets, config.runs()
     roa = json.loads((run_dir / "roa.json").read_text())
     certs = {(c["method"], c["seed"]): c for c in roa.get("certificates", [])}
     with np.load(run_dir / "roa_points.npz") as npz:
@@ -80,14 +79,14 @@ def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> li
     for r, meta in enumerate(runs):
         if methods and meta["method"] not in methods:
             continue
-        params = jax.tree_util.tree_map(lambda a, r=r: a[r], tree)
+        actor = jax.tree_util.tree_map(lambda a, r=r: a[r], all_params.actor)
         cert = certs.get((meta["method"], meta["seed"]), {})
         row = {"method": meta["method"], "seed": meta["seed"], "form": config.nlf_form,
                "basin": float(converged[r][subsets[FEASIBLE]].mean()),
                "s_cert": cert.get("shares", {}).get(FEASIBLE, math.nan),
                "hole_vset": cert.get("hole_level", math.nan),
                "witness_vset": cert.get("counts", {}).get("witness_level", math.nan),
-               **rest_row(env, CE.ActorPolicy(nets.actor), params["actor"], points, subsets, rng, n_samples)}
+               **rest_row(env, CE.ActorPolicy(nets.actor), actor, points, subsets, rng, n_samples)}
         log(f"{meta['method']} seed {meta['seed']}: rest {np.round(row['rest_point'], 4).tolist()} "
             f"rho {row['rho']:.3f} (regulated {row['rho_regulated']:.3f}), S_rest {row['s_rest']:.3f}, "
             f"c_up/c_hole {row['c_up_rest'] / row['hole_rest'] if row['hole_rest'] else math.nan:.3f}, "

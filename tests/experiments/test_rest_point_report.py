@@ -1,0 +1,38 @@
+"""experiments/rest_point.py's report from rows: its counts follow the rows, not a fixed text."""
+
+import math
+
+from experiments.rest_point import report, summary_lines
+
+
+def row(method, seed, basin, witness, settled=True, reason="", rho=0.9, rho_reg=2.0, c_up=1.001, cart=0.1):
+    return {"method": method, "seed": seed, "basin": basin, "s_cert": 0.0, "hole_vset": 1.0, "witness_vset": witness,
+            "rest_point": [cart, -0.0017, 0.0, 0.0], "settled": settled, "rho": rho, "rho_regulated": rho_reg,
+            "reason": reason, "c_rest": 0.0, "hole_rest": 1.0, "s_rest": 0.0 if c_up == c_up else math.nan,
+            "c_up_rest": c_up, "s_up_rest": 0.004}
+
+
+ROWS = [
+    row("sac", 0, 0.2, 1.001),
+    row("sac", 1, 0.0, 1.5, rho=1.2, c_up=math.nan),  # unstable rest point, witness well above the hole
+    row("sac", 2, 0.1, 1.0, settled=False, c_up=math.nan),  # no rest point: settles by chattering
+    row("sacla:0.5", 0, 0.0, 1.002, reason="the rest point lies outside D", c_up=math.nan, cart=1.002),
+]
+
+
+def test_summary_counts_follow_the_rows():
+    text = "\n".join(summary_lines(ROWS))
+    assert "within 1 % of the hole level in 3 of 4 runs (largest ratio 1.500)" in text
+    assert "2 of 4 policies come to rest upright inside D, 1 of them linearly stable" in text
+    assert "(rho_reg > 1) at 2 of the 2" in text
+    assert "1 of the 2 policies with B > 0 have no stable rest point" in text
+    assert "c_up/hole 1.0010 to 1.0010, S_up at most 0.4 %" in text
+
+
+def test_table_marks_rest_points_and_leaves_out_their_numbers_where_there_is_none():
+    lines = report(ROWS, "cmd", "hw").splitlines()
+    table = {tuple(c.strip() for c in line.strip("|").split("|"))[:2]: line for line in lines if line.startswith("| s")}
+    assert "| +0.100 | 0.900 | 2.000 |" in table[("sac", "0")]
+    assert "| none | - | - |" in table[("sac", "2")]
+    assert "| on the stops | - | - |" in table[("sacla:0.5", "0")]
+    assert "Command: `cmd`" in lines and "Hardware: hw" in lines

@@ -383,32 +383,41 @@ def _corner_offsets(d: int) -> np.ndarray:
 
 
 class JacobianTable:
-    """Per coarse cell, filled on first use: Db = factor x the largest |dF/dx - I| entry (elementwise) over
-    the cell's stencil, its 2^d corners and its centre. Corners are grid vertices shared by the cells
-    around them, so each vertex's Jacobian is computed once. Cells never stepped are never stencilled.
+    """Per coarse cell, filled on first use, from central-difference Jacobians over the cell's stencil (its
+    2^d corners and its centre): Db = factor x the largest |dF/dx - I| entry (elementwise; `bound`), and
+    factor x the elementwise spread max - min of dF/dx (`spread`, for jacobian_interval.py). Corners are
+    grid vertices shared by the cells around them, so each vertex's Jacobian is computed once. Cells never
+    stepped are never stencilled.
 
-    bound(cells (m,) flat coarse indices) -> (m, d, d); largest_norm(): the stencils' largest ||dF/dx||_2."""
+    bound(cells (m,) flat coarse indices) -> (m, d, d); spread(cells) -> (m, d, d); largest_norm(): the
+    stencils' largest ||dF/dx||_2."""
 
     def __init__(self, step: Callable, lo, shape, half, factor: float, fd_fraction: float):
         self.step, self.lo, self.shape, self.half = step, np.asarray(lo, float), tuple(shape), np.asarray(half)
         self.factor, self.delta = factor, fd_fraction * 2 * self.half
         d = len(self.shape)
         self.vertex_shape = tuple(k + 1 for k in self.shape)
-        self.vertex_dev = np.full((math.prod(self.vertex_shape), d, d), np.nan)
-        self.vertex_norm = np.full(math.prod(self.vertex_shape), np.nan)
+        self.vertex_jac = np.full((math.prod(self.vertex_shape), d, d), np.nan)
         self.cell_bound = np.full((math.prod(self.shape), d, d), np.nan)
+        self.cell_spread = np.full((math.prod(self.shape), d, d), np.nan)
         self.cell_norm = np.full(math.prod(self.shape), np.nan)
         self.n_stencil = 0
         self.seconds = 0.0
 
-    def bound(self, cells) -> np.ndarray:
+    def _filled(self, cells) -> np.ndarray:
         cells = np.asarray(cells)
         missing = np.unique(cells[np.isnan(self.cell_bound[cells, 0, 0])])
         if missing.size:
             start = time.perf_counter()
             self._fill(missing)
             self.seconds += time.perf_counter() - start
-        return self.cell_bound[cells]
+        return cells
+
+    def bound(self, cells) -> np.ndarray:
+        return self.cell_bound[self._filled(cells)]
+
+    def spread(self, cells) -> np.ndarray:
+        return self.cell_spread[self._filled(cells)]
 
     def largest_norm(self) -> np.ndarray:
         return self.cell_norm[np.isfinite(self.cell_norm)]
@@ -418,16 +427,17 @@ class JacobianTable:
         multi = np.stack(np.unravel_index(cells, self.shape), -1)  # (m, d)
         corners = np.ravel_multi_index(tuple((multi[:, None, :] + _corner_offsets(d)).reshape(-1, d).T),
                                        self.vertex_shape).reshape(len(cells), -1)  # (m, 2^d)
-        new_vertices = np.unique(corners[np.isnan(self.vertex_norm[corners])])
+        new_vertices = np.unique(corners[np.isnan(self.vertex_jac[corners, 0, 0])])
         vertex_points = self.lo + 2 * self.half * np.stack(np.unravel_index(new_vertices, self.vertex_shape), -1)
         centre_points = self.lo + (2 * multi + 1) * self.half
         jac = central_jacobians(self.step, np.concatenate([vertex_points, centre_points]), self.delta)
         self.n_stencil += len(jac)
-        dev, norm = np.abs(jac - np.eye(d)), np.linalg.norm(jac, ord=2, axis=(-2, -1))
         n_new = len(new_vertices)
-        self.vertex_dev[new_vertices], self.vertex_norm[new_vertices] = dev[:n_new], norm[:n_new]
-        self.cell_bound[cells] = self.factor * np.maximum(self.vertex_dev[corners].max(1), dev[n_new:])
-        self.cell_norm[cells] = np.maximum(self.vertex_norm[corners].max(1), norm[n_new:])
+        self.vertex_jac[new_vertices] = jac[:n_new]
+        stencil = np.concatenate([self.vertex_jac[corners], jac[n_new:, None]], 1)  # (m, 2^d + 1, d, d)
+        self.cell_bound[cells] = self.factor * np.abs(stencil - np.eye(d)).max(1)
+        self.cell_spread[cells] = self.factor * (stencil.max(1) - stencil.min(1))
+        self.cell_norm[cells] = np.linalg.norm(stencil, ord=2, axis=(-2, -1)).max(1)
 
 
 def coarse_index(centres, lo, half, shape) -> np.ndarray:

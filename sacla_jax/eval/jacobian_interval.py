@@ -18,8 +18,6 @@ certifies too much, which the rollout audit catches. F(C) lies in F(x_i) +- ((|J
 from __future__ import annotations
 
 import dataclasses
-import math
-import time
 from collections.abc import Callable
 
 import jax.numpy as jnp
@@ -27,45 +25,6 @@ import numpy as np
 
 from sacla_jax.eval import certificate as CE
 from sacla_jax.eval import certify as C
-
-
-class JacobianSpread:
-    """Per coarse cell, filled on first use: factor x (max - min) of dF/dx over the cell's stencil, elementwise.
-    Vertices are shared by the cells around them, so each vertex's Jacobian is computed once.
-
-    spread(cells (m,) flat coarse indices) -> (m, d, d)."""
-
-    def __init__(self, step: Callable, lo, shape, half, factor: float, delta):
-        self.step, self.lo, self.shape, self.half = step, np.asarray(lo, float), tuple(shape), np.asarray(half)
-        self.factor, self.delta = factor, np.asarray(delta, float)
-        d = len(self.shape)
-        self.vertex_shape = tuple(k + 1 for k in self.shape)
-        self.vertex_jac = np.full((math.prod(self.vertex_shape), d, d), np.nan)
-        self.cell_spread = np.full((math.prod(self.shape), d, d), np.nan)
-        self.n_stencil, self.seconds = 0, 0.0
-
-    def spread(self, cells) -> np.ndarray:
-        cells = np.asarray(cells)
-        missing = np.unique(cells[np.isnan(self.cell_spread[cells, 0, 0])])
-        if missing.size:
-            start = time.perf_counter()
-            self._fill(missing)
-            self.seconds += time.perf_counter() - start
-        return self.cell_spread[cells]
-
-    def _fill(self, cells: np.ndarray):
-        d = len(self.shape)
-        multi = np.stack(np.unravel_index(cells, self.shape), -1)
-        corners = np.ravel_multi_index(tuple((multi[:, None, :] + CE._corner_offsets(d)).reshape(-1, d).T),
-                                       self.vertex_shape).reshape(len(cells), -1)
-        new = np.unique(corners[np.isnan(self.vertex_jac[corners, 0, 0])])
-        vertex_points = self.lo + 2 * self.half * np.stack(np.unravel_index(new, self.vertex_shape), -1)
-        centre_points = self.lo + (2 * multi + 1) * self.half
-        jac = CE.central_jacobians(self.step, np.concatenate([vertex_points, centre_points]), self.delta)
-        self.n_stencil += len(jac)
-        self.vertex_jac[new] = jac[:len(new)]
-        stencil = np.concatenate([self.vertex_jac[corners], jac[len(new):, None]], 1)  # (m, 2^d + 1, d, d)
-        self.cell_spread[cells] = self.factor * (stencil.max(1) - stencil.min(1))
 
 
 def _interval_product(a_lo, a_hi, b_lo, b_hi):
@@ -105,7 +64,7 @@ class CentredBounds:
         return C.CellBounds(v_gap, dv_gap, image_half, jnp.sum(g_image * image_half, -1))
 
 
-def centred_host_step(step: Callable, table: JacobianSpread, lo, coarse_half, shape, round_eps: float):
+def centred_host_step(step: Callable, table: CE.JacobianTable, lo, coarse_half, shape, round_eps: float):
     """A HostStep function for CentredBounds: (F(x_i), [Jc_i, E_c, rho_i]) per cell centre."""
 
     def host_step(centres):

@@ -5,16 +5,17 @@ learned policy that stabilises the pole THROUGH the cart (its regulated block al
 closed loop is not) cannot make such a V decrease near the equilibrium set: at theta = theta_dot = 0 with
 the cart off its rest point the policy tilts the pole, and V_set rises from 0. This module measures the
 policy apart from the learned V: find the closed loop's rest point x* (F(x*) = x*, all axes), linearise
-F there (A = dF/dx), solve the discrete Lyapunov equation A^T P A - P = -Q, and certify the sublevel set
-{V_rest < c} of V_rest(x) = (x - x*)^T P (x - x*) with the grid certifier (eval/certify.py) on every
-axis: all axes are split, the image box is checked on every axis (no assumption on the cart) and the
-level stays off every face of D.
+F there (A = dF/dx), solve the discrete Lyapunov equation A^T P A - P = -Q (certify.local_certificate),
+and certify the sublevel set {V_rest < c} of V_rest(x) = (x - x*)^T P (x - x*) with the grid certifier
+(eval/certify.py) on every axis: all axes are split, the image box is checked on every axis (no
+assumption on the cart) and the level stays off every face of D.
 
 - Q = diag(1 / w_j^2), w the half widths of D: each axis weighed by its range, so P does not favour an axis
   by its units alone.
 - Exact gradient bounds: grad V_rest = 2 P (x - x*) is linear, so over a box m +- r it lies in
-  2 P (m - x*) +- 2 |P| r (widened by a few float64 eps). The Jacobian bound of F (the one estimated input)
-  and the rounding allowance are certificate.py's, through the same SplitBounds.
+  2 P (m - x*) +- 2 |P| r (widened by a few float64 eps). F's Jacobian enters as centred intervals
+  (jacobian_interval.CentredBounds: the one estimated input, the stencil's spread); the rounding allowance
+  is certificate.py's.
 - The hole: V_rest <= c_hole, c_hole = the largest V_rest over x* + the basin's tolerance box on the
   regulated axes (the cart at x*). Inside it the linearisation decides: rho(A) < 1 and P > 0 make x* locally
   asymptotically stable, so the set certified is a region of attraction of x* given F's bound.
@@ -41,19 +42,6 @@ GRAD_WIDEN = 1e-12  # relative widening of the float64 gradient intervals (their
 
 
 # ----------------------------------------------------------------------------- linear algebra
-
-
-def discrete_lyapunov(a, q) -> np.ndarray:
-    """P with A^T P A - P = -Q (A (d, d) with spectral radius < 1, Q symmetric): the unique solution,
-    symmetrised; a ValueError when rho(A) >= 1 (no positive solution exists)."""
-    a, q = np.asarray(a, float), np.asarray(q, float)
-    radius = float(np.abs(np.linalg.eigvals(a)).max())
-    if not radius < 1.0:
-        raise ValueError(f"discrete_lyapunov: the spectral radius of A is {radius:.4g} >= 1")
-    d = len(a)
-    # row-major vec(A^T P A) = kron(A^T, A^T) vec(P)
-    p = np.linalg.solve(np.kron(a.T, a.T) - np.eye(d * d), -q.ravel()).reshape(d, d)
-    return 0.5 * (p + p.T)
 
 
 class RestPoint(NamedTuple):
@@ -252,7 +240,7 @@ def certify_rest_point(env, policy: Callable, policy_params, *, points=None,
     if not rest.spectral_radius < 1.0:
         return _no_certificate(f"the linearisation at the rest point is not stable (spectral radius "
                                f"{rest.spectral_radius:.4g})", rest, p, lo, hi, timings, points)
-    p = discrete_lyapunov(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2))
+    p = C.local_certificate(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2)).P
     params = QuadraticParams(jnp.asarray(p), jnp.asarray(rest.x))
     hole = rest_hole_level(params, desc)
     cert, counts = _search(env, policy, policy_params, params, lo, hi, hole, settings, timings)
@@ -273,8 +261,7 @@ def _search(env, policy, policy_params, params: QuadraticParams, lo, hi, hole, s
     spacing = np.minimum(settings.regulated_spacing, hi - lo)
     shape, coarse_half = C.grid_shape_and_half(lo, hi, spacing)
     step = CE.closed_loop(env, policy, policy_params, settings.batch_size)
-    table = JI.JacobianSpread(step, lo, shape, coarse_half, settings.lip_f_factor,
-                              settings.fd_fraction * 2 * coarse_half)
+    table = CE.JacobianTable(step, lo, shape, coarse_half, settings.lip_f_factor, settings.fd_fraction)
     host_step = JI.centred_host_step(step, table, lo, coarse_half, shape, settings.round_eps)
     t = time.perf_counter()
     every = np.ones(d, bool)

@@ -27,14 +27,14 @@ def wavy(x):
 
 
 def quadratic():
-    p = RP.discrete_lyapunov(A, np.eye(2))
+    p = C.solve_discrete_lyapunov(A, np.eye(2))
     return p, RP.QuadraticParams(jnp.asarray(p), jnp.zeros(2))
 
 
 def bounds_and_aux(step, centres, half):
     """CentredBounds on cells (centres, half) and the host step's aux, with the table of the SPACING grid."""
     shape, coarse_half = C.grid_shape_and_half(LO, HI, SPACING)
-    table = JI.JacobianSpread(step, LO, shape, coarse_half, 1.5, 0.01 * 2 * coarse_half)
+    table = CE.JacobianTable(step, LO, shape, coarse_half, 1.5, 0.01)
     x_next, aux = JI.centred_host_step(step, table, LO, coarse_half, shape, 16.0)(centres)
     return x_next, aux
 
@@ -63,7 +63,7 @@ def test_centred_bounds_hold_over_sampled_cells_of_a_nonlinear_map():
 def test_centred_bounds_are_tighter_than_the_split_rule_near_the_equilibrium(a, most):
     """For a linear map d dV/dx = 2 (A^T P A - P) x = -2 x: the centred margin is near that, the split rule's
     |J - I| G' term is not, the less so the further A is from I (the second map: a fast rotation)."""
-    p = RP.discrete_lyapunov(a, np.eye(2))
+    p = C.solve_discrete_lyapunov(a, np.eye(2))
     params = RP.QuadraticParams(jnp.asarray(p), jnp.zeros(2))
     centres = np.array([[0.05, -0.03], [0.2, 0.1], [-0.4, 0.3]])
     half = np.full((3, 2), 0.01)
@@ -93,7 +93,7 @@ def test_linear_system_certifies_nearly_the_largest_sublevel_set_in_the_box():
     p, _ = quadratic()
     c_star = float(np.min(1.0 / np.diag(np.linalg.inv(p))))
     shape, coarse_half = C.grid_shape_and_half(LO, HI, SPACING)
-    table = JI.JacobianSpread(linear, LO, shape, coarse_half, 1.5, 0.01 * 2 * coarse_half)
+    table = CE.JacobianTable(linear, LO, shape, coarse_half, 1.5, 0.01)
     host = JI.centred_host_step(linear, table, LO, coarse_half, shape, 16.0)
     cert = certify_linear(JI.CentredBounds(RP.QuadraticGradInterval()), host, hole=0.02 * c_star)
     assert cert.level <= c_star * (1 + 1e-9)
@@ -103,7 +103,7 @@ def test_linear_system_certifies_nearly_the_largest_sublevel_set_in_the_box():
 @pytest.mark.parametrize("factor", [1.5])
 def test_the_spread_table_measures_the_jacobian_range_of_each_coarse_cell(factor):
     shape, coarse_half = C.grid_shape_and_half(LO, HI, SPACING)
-    table = JI.JacobianSpread(wavy, LO, shape, coarse_half, factor, 1e-4 * np.ones(2))
+    table = CE.JacobianTable(wavy, LO, shape, coarse_half, factor, 4e-4)
     cell = int(np.ravel_multi_index((3, 5), shape))
     spread = table.spread([cell])[0]
     lo_corner = LO + 2 * coarse_half * np.array([3, 5])

@@ -1,40 +1,14 @@
-"""The rest-point reference's pure parts against closed forms: the discrete Lyapunov equation, the exact
-gradient intervals of a quadratic, and the rest point of affine maps (the env-level case is in
-test_certificate.py, beside the LQR it shares a compiled step with)."""
+"""The rest-point reference against independent answers: the exact gradient intervals of a quadratic,
+the rest point of affine maps, the witness bound, the scalar LQR's closed form, and on the MJX pendulum
+its linearisation's kinematics and the rest point the asset's geometry predicts."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sacla_jax.eval import certify as C
 from sacla_jax.eval import rest_point as RP
-
-
-def test_discrete_lyapunov_diagonal_closed_form():
-    a = np.diag([0.5, -0.8, 0.1])
-    p = RP.discrete_lyapunov(a, np.eye(3))
-    np.testing.assert_allclose(p, np.diag(1.0 / (1.0 - np.diag(a) ** 2)), rtol=1e-12)
-
-
-def test_discrete_lyapunov_solves_the_equation_and_is_positive():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(4, 4))
-    a *= 0.95 / np.abs(np.linalg.eigvals(a)).max()
-    q = np.diag([1.0, 4.0, 0.25, 2.0])
-    p = RP.discrete_lyapunov(a, q)
-    np.testing.assert_allclose(a.T @ p @ a - p, -q, atol=1e-9)
-    np.testing.assert_array_equal(p, p.T)
-    assert np.linalg.eigvalsh(p).min() > 0
-    # the quadratic falls by x^T Q x along the linear map: the property the certificate uses
-    x = rng.normal(size=(100, 4))
-    v = np.einsum("ni,ij,nj->n", x, p, x)
-    v_next = np.einsum("ni,ij,nj->n", x @ a.T, p, x @ a.T)
-    np.testing.assert_allclose(v_next - v, -np.einsum("ni,ij,nj->n", x, q, x), rtol=1e-9, atol=1e-9)
-
-
-def test_discrete_lyapunov_rejects_an_unstable_map():
-    with pytest.raises(ValueError, match="spectral radius of A is 1.1"):
-        RP.discrete_lyapunov(np.diag([0.5, 1.1]), np.eye(2))
 
 
 def test_quadratic_gradient_interval_holds_the_gradients_of_the_box_and_is_tight():
@@ -135,7 +109,7 @@ def test_rest_point_of_a_biased_lqr_and_its_quadratic(pendulum, pendulum_lqr):
     assert rest.spectral_radius < 1.0
     desc = CE.describe(pendulum)
     lo, hi = CE.domain(desc)
-    p = RP.discrete_lyapunov(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2))
+    p = C.solve_discrete_lyapunov(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2))
     qp = RP.QuadraticParams(jnp.asarray(p), jnp.asarray(rest.x))
     hole = RP.rest_hole_level(qp, desc)
     samples = rest.x + np.random.default_rng(0).normal(size=(2048, 4)) * 0.02

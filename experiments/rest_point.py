@@ -61,6 +61,9 @@ def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -
                                        res.hole_level, _samples(rng, res.lo, res.hi, res.rest.x, n_samples))
         row["c_up_rest"] = c_up
         row["s_up_rest"] = float((RP.quadratic_values(params, points) < c_up)[subsets[FEASIBLE]].mean())
+        # a sound certificate never passes a sampled point where V_rest does not fall: a level above c_up
+        # means the estimated Jacobian spread was too small
+        row["above_witness"] = bool(res.c_cert > c_up)
     row["seconds"] = time.perf_counter() - start
     return row
 
@@ -75,7 +78,7 @@ def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> li
     with np.load(run_dir / "roa_points.npz") as npz:
         points, converged = npz["points"], npz["basin_converged"]
         subsets = {k[len("subset_"):]: npz[k] for k in npz.files if k.startswith("subset_") and k != "subset_all"}
-    rows, rng = [], np.random.default_rng(0)
+    rows = []
     for r, meta in enumerate(runs):
         if methods and meta["method"] not in methods:
             continue
@@ -86,7 +89,9 @@ def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> li
                "s_cert": cert.get("shares", {}).get(FEASIBLE, math.nan),
                "hole_vset": cert.get("hole_level", math.nan),
                "witness_vset": cert.get("counts", {}).get("witness_level", math.nan),
-               **rest_row(env, CE.ActorPolicy(nets.actor), actor, points, subsets, rng, n_samples)}
+               # the sample of D is the run's own (seeded by its index), whichever runs --methods keeps
+               **rest_row(env, CE.ActorPolicy(nets.actor), actor, points, subsets, np.random.default_rng(r),
+                          n_samples)}
         log(f"{meta['method']} seed {meta['seed']}: rest {np.round(row['rest_point'], 4).tolist()} "
             f"rho {row['rho']:.3f} (regulated {row['rho_regulated']:.3f}), S_rest {row['s_rest']:.3f}, "
             f"c_up/c_hole {row['c_up_rest'] / row['hole_rest'] if row['hole_rest'] else math.nan:.3f}, "
@@ -193,6 +198,9 @@ def report(rows: list[dict], command: str, hardware: str) -> str:
                      f"{_ratio(r['witness_vset'], r['hole_vset'])} | {_rest_cell(r)} | {rho} | {rho_reg} | "
                      f"{_pct(r['s_rest'])} | {_ratio(r['c_up_rest'], r['hole_rest'])} | "
                      f"{_pct(r.get('s_up_rest', math.nan))} |")
+    above = [f"{r['method']} seed {r['seed']}" for r in rows if r.get("above_witness")]
+    lines += ["", "Certified levels above their sampled witness bound (an estimated input too small): "
+              + (", ".join(above) if above else "none")]
     return "\n".join(lines + [""])
 
 

@@ -7,12 +7,14 @@ true d dV/dx near the equilibrium is of the size of dV's own gradient (for a qua
 
     J in Jc_i +- E_c,   Jc_i = dF/dx at the cell's centre (central differences, every evaluated cell),
                         E_c = factor x the elementwise spread (max - min) of dF/dx over the coarse cell's
-                              stencil (its 2^d corners and centre), inherited by its refined cells,
+                              stencil, its 2^d corners and centre (certificate.JacobianTable.spread),
+                              inherited by its refined cells,
 
 and the decrease margin is the interval product [J]^T [grad V]_image - [grad V]_cell, evaluated per axis:
 the signs of Jc and of grad V survive, so the two gradients cancel where they do. The spread is the one
 estimated input (as Db is for SplitBounds): a stencil that misses the Jacobian's extremes in a coarse cell
-certifies too much, which the rollout audit catches. F(C) lies in F(x_i) +- ((|Jc| + E)(h + u) + 2 rho).
+certifies too much, which a level above the sampled witness bound (rest_point.level_upper_bound) or the
+rollout audit exposes. F(C) lies in F(x_i) +- ((|Jc| + E)(h + u) + 2 rho).
 """
 
 from __future__ import annotations

@@ -36,3 +36,6 @@ def test_table_marks_rest_points_and_leaves_out_their_numbers_where_there_is_non
     assert "| none | - | - |" in table[("sac", "2")]
     assert "| on the stops | - | - |" in table[("sacla:0.5", "0")]
     assert "Command: `cmd`" in lines and "Hardware: hw" in lines
+    assert lines[-1].endswith("(an estimated input too small): none")
+    flagged = report([*ROWS, {**ROWS[0], "seed": 9, "above_witness": True}], "cmd", "hw").splitlines()
+    assert flagged[-1].endswith("(an estimated input too small): sac seed 9")

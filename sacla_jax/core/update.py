@@ -201,11 +201,10 @@ class _CertBatch(NamedTuple):
         return (1.0 - hp.w_true_lie) * wm + hp.w_true_lie * true
 
 
-def _settle_penalty(nets: Networks, nlf_params, batch: Transition, equilibrium, hp: RunHyperparams):
+def _settle_penalty(nets: Networks, nlf_params, v_x, next_obs, equilibrium, hp: RunHyperparams):
     """certificate_loss.settle_penalty on the replayed transitions, with V_set(x) = V(x, g(x))
-    on both sides, as the certificate measures it; one NLF forward over [x; x']."""
-    rows = jnp.concatenate([batch.obs, batch.next_obs])
-    v_x, v_next = jnp.split(_v_fn(nets, nlf_params)(rows, equilibrium(rows)), 2)
+    on both sides, as the certificate measures it; v_x = V_set(x) is the Lie terms' own."""
+    v_next = _v_fn(nets, nlf_params)(next_obs, equilibrium(next_obs))
     return certificate_loss.settle_penalty(v_x, v_next, hp.kappa)
 
 
@@ -312,12 +311,13 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int, c
         wm_params, wm_opt, wm_loss = jax.named_call(_wm_step, name="wm_update")(nets, p, opt, hp, batch)
         # The shaped reward uses the NLF and WM as just updated (same u, same WM noise).
         with jax.named_scope("shaped_reward"):
-            lie, _, v_g = lyapunov.lie_terms(
+            lie, v_x, v_g = lyapunov.lie_terms(
                 _v_fn(nets, nlf_params), x, g, _wm_draws(nets, config, wm_params, x, u, k_noise)
             )
             reward = lyapunov.shaped_reward(batch.reward, lie, v_g, hp.w_r, hp.w_L, hp.w_P)
             if config.settle_terms:  # compiled in only then: the other programs are unchanged
-                reward = reward - hp.w_settle * _settle_penalty(nets, nlf_params, batch, equilibrium, hp)
+                settle = _settle_penalty(nets, nlf_params, v_x, batch.next_obs, equilibrium, hp)
+                reward = reward - hp.w_settle * settle
             reward = jax.lax.stop_gradient(reward)
         pi_next = jax.lax.stop_gradient(pi_next)
         critic_params, critic_opt, critic_loss = jax.named_call(_critic_step, name="critic_update")(

@@ -9,9 +9,10 @@ Each RUN_DIR is a trained, exported run directory evaluated with `sacla-jax eval
   grid centre where dV >= 0): no certificate of that V can reach above the witness;
 - the policy's rest point x* (F(x*) = x*), the spectral radius of dF/dx there on all axes and on the
   regulated block alone (> 1: the pole is held up only through the cart, which V_set ignores);
-- V_rest = (x - x*)^T P (x - x*) from the discrete Lyapunov equation at x* (eval/rest_point.py): its
-  certified share S_rest, and c_up / c_hole, c_up the lowest V_rest above the hole at a sample of D where a
-  true step does not lower it (an upper bound of any certificate of V_rest).
+- V_rest = (x - x*)^T P (x - x*) from the discrete Lyapunov equation of A / sqrt(rho(A)) at x*, certified
+  in the coordinates where it is |z|^2 (eval/rest_point.py): its certified share S_rest, and c_up / c_hole,
+  c_up the lowest V_rest above the hole at a sample of D where a true step does not lower it (an upper bound
+  of any certificate of V_rest; at most 1.01 skips the search).
 --lqr adds a full-state LQR of the env's linearisation (Q = diag(1 / w^2), w D's half widths, R = 1) as
 the reference of a smooth controller, with its own basin rollouts.
 """
@@ -48,17 +49,17 @@ def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -
     """The rest-point numbers of one closed loop (module docstring)."""
     desc = CE.describe(env)
     start = time.perf_counter()
-    res = RP.certify_rest_point(env, policy, policy_params, points=points, masks=subsets)
+    res = RP.certify_rest_point(env, policy, policy_params, points=points, masks=subsets,
+                                witness_sample=lambda lo, hi, centre: _samples(rng, lo, hi, centre, n_samples))
     reg = np.flatnonzero(desc.regulated)
     row = {"rest_point": res.rest.x.tolist(), "settled": res.rest.settled, "rho": res.rest.spectral_radius,
            "rho_regulated": float(np.abs(np.linalg.eigvals(res.rest.jacobian[np.ix_(reg, reg)])).max()),
            "reason": res.reason, "c_rest": res.c_cert, "hole_rest": res.hole_level,
-           "s_rest": res.shares.get(FEASIBLE, math.nan), "c_up_rest": math.nan}
+           "s_rest": res.shares.get(FEASIBLE, math.nan), "c_up_rest": math.nan,
+           "inside_rest": res.counts.get("level_inside_domain", math.nan)}
     if np.all(np.isfinite(res.p)):
         params = RP.QuadraticParams(jnp.asarray(res.p), jnp.asarray(res.rest.x))
-        step = CE.closed_loop(env, policy, policy_params, 4096)
-        c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(params, x), res.lo, res.hi,
-                                       res.hole_level, _samples(rng, res.lo, res.hi, res.rest.x, n_samples))
+        c_up = res.witness_level
         row["c_up_rest"] = c_up
         row["s_up_rest"] = float((RP.quadratic_values(params, points) < c_up)[subsets[FEASIBLE]].mean())
         # a sound certificate never passes a sampled point where V_rest does not fall: a level above c_up
@@ -171,8 +172,11 @@ def summary_lines(rows: list[dict]) -> list[str]:
             ratio = _ratio(r["c_up_rest"], r["hole_rest"])
             lines.append(f"- {r['method']}: B {_pct(r['basin'])} %, c_up/hole {ratio}, "
                          f"S_up {_pct(r.get('s_up_rest', math.nan))} %, S_rest {_pct(r['s_rest'])} % (gain K "
-                         f"{np.round(r['gain'], 3).tolist()}): a smooth controller contracts V_rest beyond the "
-                         "hole, but the largest such quadratic set inside D holds a small part of its basin.")
+                         f"{np.round(r['gain'], 3).tolist()}; certified to c_rest/hole "
+                         f"{_ratio(r['c_rest'], r['hole_rest'])}, the largest ellipsoid inside D at "
+                         f"{_ratio(r.get('inside_rest', math.nan), r['hole_rest'])}): a smooth controller is "
+                         "certified beyond the hole, but the largest quadratic set inside D holds a small part "
+                         "of its basin.")
     return lines
 
 
@@ -183,7 +187,8 @@ def report(rows: list[dict], command: str, hardware: str) -> str:
              "step does not lower it, over its hole level: at <= 1 no certificate of that V reaches beyond the "
              "hole. rest point: the cart's place at x* (F(x*) = x*), none when the rollout from 0 does not come "
              "to rest; rho, rho_reg: spectral radius of dF/dx at x*, on all axes and on (theta, theta_dot) "
-             "alone. S_rest: the certified share of V_rest, the discrete-Lyapunov quadratic at x*; c_up/hole: "
+             "alone. S_rest: the certified share of V_rest, the contracting discrete-Lyapunov quadratic at x* "
+             "(certified in the coordinates where it is |z|^2; no search where c_up/hole <= 1.01); c_up/hole: "
              "the witness bound for V_rest from a sample of D, S_up the share below c_up (an upper bound of "
              "S_rest). experiments/rest_point.py says how each is computed.", "",
              f"Command: `{command}`", "", f"Hardware: {hardware}", "", "## Summary", "", *summary_lines(rows), "",

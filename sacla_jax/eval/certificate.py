@@ -491,6 +491,7 @@ class Settings(NamedTuple):
     # The abs form's level is 0 whenever net changes sign on D (_zero_reason): its search is skipped
     # (no cell stepped) unless search_abs, which runs it for the raw level and the failing cells.
     search_abs: bool = False
+    whitened_cells: int = 8  # coarse cells per axis of the rest-point certificate's z box (rest_point.py)
 
 
 class RunCertificate(NamedTuple):

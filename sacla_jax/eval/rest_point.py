@@ -5,17 +5,19 @@ learned policy that stabilises the pole THROUGH the cart (its regulated block al
 closed loop is not) cannot make such a V decrease near the equilibrium set: at theta = theta_dot = 0 with
 the cart off its rest point the policy tilts the pole, and V_set rises from 0. This module measures the
 policy apart from the learned V: find the closed loop's rest point x* (F(x*) = x*, all axes), linearise
-F there (A = dF/dx), solve the discrete Lyapunov equation A^T P A - P = -Q (certify.local_certificate),
-and certify the sublevel set {V_rest < c} of V_rest(x) = (x - x*)^T P (x - x*) with the grid certifier
-(eval/certify.py) on every axis: all axes are split, the image box is checked on every axis (no
-assumption on the cart) and the level stays off every face of D.
+F there (A = dF/dx), solve the discrete Lyapunov equation of A / r, r = sqrt(rho(A)), (A / r)^T P (A / r)
+- P = -Q (contracting_lyapunov_matrix: V falls by at least 1 - r^2 of itself a step on the linearisation,
+in every direction), and certify the sublevel set {V_rest < c} of V_rest(x) = (x - x*)^T P (x - x*) with
+the grid certifier (eval/certify.py) on every axis: in the coordinates z = (x - x*) L, P = L L^T, where
+V_rest = |z|^2 and its sublevel sets are balls (Whitening), every z axis is split, the image box is checked
+on every axis (no assumption on the cart) and the level stays inside D (the largest ellipsoid in D caps it).
 
 - Q = diag(1 / w_j^2), w the half widths of D: each axis weighed by its range, so P does not favour an axis
   by its units alone.
-- Exact gradient bounds: grad V_rest = 2 P (x - x*) is linear, so over a box m +- r it lies in
-  2 P (m - x*) +- 2 |P| r (widened by a few float64 eps). F's Jacobian enters as centred intervals
-  (jacobian_interval.CentredBounds: the one estimated input, the stencil's spread); the rounding allowance
-  is certificate.py's.
+- Exact gradient bounds: grad V_rest = 2 z is linear, so over a box m +- r it lies in 2 m +- 2 r (widened
+  by a few float64 eps; QuadraticGradInterval with P = I). F's Jacobian in z, L^T (dF/dx) L^-T, enters as
+  centred intervals (jacobian_interval.CentredBounds: the one estimated input, the stencil's spread over
+  each coarse z cell); float32 rounding of F and of the cells' states is mapped into z.
 - The hole: V_rest <= c_hole, c_hole = the largest V_rest over x* + the basin's tolerance box on the
   regulated axes (the cart at x*). Inside it the linearisation decides: rho(A) < 1 and P > 0 make x* locally
   asymptotically stable, so the set certified is a region of attraction of x* given F's bound.
@@ -82,6 +84,18 @@ def find_rest_point(step: Callable, start, steps: int = 2000, newton: int = 3, t
     residual = float(np.abs(step(x)[0] - x[0]).max())
     jac = CE.central_jacobians(step, x, delta)[0]
     return RestPoint(x[0], bool(residual < tol), residual, jac)
+
+
+def contracting_lyapunov_matrix(a, q) -> np.ndarray:
+    """P of (A / r)^T P (A / r) - P = -Q with r = sqrt(rho(A)) (rho < 1): then A^T P A = r^2 (P - Q), so on
+    the linearisation x^T P x falls by at least the fraction 1 - r^2 a step, in every direction. The
+    equation of A itself (r = 1) may leave a direction in which V barely falls, which no finite grid can
+    certify; here the weakest direction contracts like the slowest mode, halfway to 1 in log scale."""
+    a = np.asarray(a, float)
+    rho = float(np.abs(np.linalg.eigvals(a)).max())
+    if not rho < 1.0:
+        raise ValueError(f"contracting_lyapunov_matrix: A must be stable, its spectral radius is {rho:.4g}")
+    return C.local_certificate(a / math.sqrt(rho) if rho > 0 else a, q).P
 
 
 def lqr_gain(a, b, q, r, iterations: int = 5000, tol: float = 1e-12) -> np.ndarray:
@@ -197,9 +211,11 @@ class RestCertificate(NamedTuple):
     hi: np.ndarray
     timings: dict
     certificate: C.Certificate | None
+    witness_level: float = math.inf  # c_up from the witness sample (level_upper_bound); inf without one
 
     def summary(self) -> dict:
         return {"c_cert": self.c_cert, "hole_level": self.hole_level, "reason": self.reason,
+                "witness_level": self.witness_level,
                 "shares": self.shares, "rest_point": self.rest.x.tolist(), "settled": self.rest.settled,
                 "residual": self.rest.residual, "spectral_radius": self.rest.spectral_radius,
                 "counts": self.counts, "lo": self.lo.tolist(), "hi": self.hi.tolist(), "timings": self.timings}
@@ -220,9 +236,15 @@ def _no_certificate(reason, rest, p, lo, hi, timings, points) -> RestCertificate
 
 def certify_rest_point(env, policy: Callable, policy_params, *, points=None,
                        masks: Mapping[str, np.ndarray] | None = None, velocity_bound: float | None = None,
-                       settings: CE.Settings | None = None) -> RestCertificate:
+                       settings: CE.Settings | None = None,
+                       witness_sample: Callable | None = None) -> RestCertificate:
     """The rest-point reference certificate of F(x) = env.step(x, policy(policy_params, x)) (module
-    docstring). policy as in certificate.certify_closed_loop; points, masks: test points for the shares."""
+    docstring). policy as in certificate.certify_closed_loop; points, masks: test points for the shares.
+    witness_sample(lo, hi, x*) -> states (n, d): a sample for the witness bound c_up (level_upper_bound),
+    taken before the search; at c_up <= (1 + HOLE_SLACK) c_hole a sampled point just outside the hole
+    where one true step does not lower V_rest already shows that nothing beyond the hole can be
+    certified, and the search is skipped (the grid's centres rarely fall in so thin a shell, so the
+    search itself would only stop at its budget)."""
     settings = CE.Settings() if settings is None else settings
     t_start, timings = time.perf_counter(), {}
     env = getattr(env, "unwrapped", env)
@@ -240,40 +262,107 @@ def certify_rest_point(env, policy: Callable, policy_params, *, points=None,
     if not rest.spectral_radius < 1.0:
         return _no_certificate(f"the linearisation at the rest point is not stable (spectral radius "
                                f"{rest.spectral_radius:.4g})", rest, p, lo, hi, timings, points)
-    p = C.local_certificate(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2)).P
+    p = contracting_lyapunov_matrix(rest.jacobian, np.diag(1.0 / (0.5 * (hi - lo)) ** 2))
     params = QuadraticParams(jnp.asarray(p), jnp.asarray(rest.x))
     hole = rest_hole_level(params, desc)
-    cert, counts = _search(env, policy, policy_params, params, lo, hi, hole, settings, timings)
-    c_cert = float(cert.level) if cert.level > hole else 0.0
-    reason = "" if c_cert > 0 else f"nothing beyond the hole is certified (level {cert.level:.3g} <= {hole:.3g})"
+    c_up = math.inf
+    if witness_sample is not None:
+        step = CE.closed_loop(env, policy, policy_params, settings.batch_size)
+        c_up, _ = level_upper_bound(step, lambda x: quadratic_values(params, x), lo, hi, hole,
+                                    witness_sample(lo, hi, rest.x))
+        timings["witness"] = time.perf_counter() - t_start - timings["rest_point"]
+    if c_up <= (1 + CE.HOLE_SLACK) * hole:
+        cert, counts, c_cert = None, {"search_skipped": True}, 0.0
+        reason = (f"nothing beyond the hole can be certified: one true step does not lower V_rest at a sampled "
+                  f"state at {c_up / hole:.4f} x the hole's level")
+    else:
+        cert, counts = _search(env, policy, policy_params, params, lo, hi, hole, settings, timings)
+        c_cert = float(cert.level) if cert.level > hole else 0.0
+        reason = "" if c_cert > 0 else f"nothing beyond the hole is certified (level {cert.level:.3g} <= {hole:.3g})"
     shares = {}
     if points is not None:
         points = np.asarray(points, float)
         in_domain = np.all((points >= lo) & (points <= hi), -1)
         shares = C.certified_share(quadratic_values(params, points), c_cert, masks, in_domain)
     timings["total"] = time.perf_counter() - t_start
-    return RestCertificate(c_cert, hole, reason, shares, rest, p, counts, lo, hi, timings, cert)
+    return RestCertificate(c_cert, hole, reason, shares, rest, p, counts, lo, hi, timings, cert, c_up)
 
 
 def _search(env, policy, policy_params, params: QuadraticParams, lo, hi, hole, settings: CE.Settings, timings):
-    """The grid certifier on every axis with V_rest and centred Jacobian intervals (jacobian_interval.py)."""
+    """The grid certifier on every axis with V_rest, in the coordinates where V_rest is |z|^2 (Whitening),
+    with centred Jacobian intervals (jacobian_interval.py)."""
+    white = Whitening.of(params, lo, hi)
     d = len(lo)
-    spacing = np.minimum(settings.regulated_spacing, hi - lo)
-    shape, coarse_half = C.grid_shape_and_half(lo, hi, spacing)
+    radius = math.sqrt(white.level_inside)
+    z_lo, z_hi = np.full(d, -radius), np.full(d, radius)
+    spacing = np.full(d, 2 * radius / settings.whitened_cells)
+    shape, coarse_half = C.grid_shape_and_half(z_lo, z_hi, spacing)
     step = CE.closed_loop(env, policy, policy_params, settings.batch_size)
-    table = CE.JacobianTable(step, lo, shape, coarse_half, settings.lip_f_factor, settings.fd_fraction)
-    host_step = JI.centred_host_step(step, table, lo, coarse_half, shape, settings.round_eps)
+    table = CE.JacobianTable(white.z_step(step), z_lo, shape, coarse_half, settings.lip_f_factor,
+                             settings.fd_fraction)
+    host_step = white.host_step(step, table, z_lo, coarse_half, shape, settings)
+    unit = QuadraticParams(jnp.eye(d), jnp.zeros(d))
     t = time.perf_counter()
     every = np.ones(d, bool)
-    cert = C.certify(C.HostStep(host_step), QuadraticV(), lo, hi, spacing,
+    cert = C.certify(C.HostStep(host_step), QuadraticV(), z_lo, z_hi, spacing,
                      bounds_fn=JI.CentredBounds(QuadraticGradInterval()), margin_rel=settings.margin_rel,
                      margin_abs=settings.margin_abs, hole_level=hole,
                      refine=C.Refine(settings.max_depth, None, settings.max_evaluations,
                                      split_boundary=settings.split_boundary, lazy_coarse=True),
-                     boundary_fails=every, image_axes=every, fn_params=params,
+                     boundary_fails=every, image_axes=every, fn_params=unit,
                      level_floor=(1 + CE.HOLE_SLACK) * hole, batch_size=settings.batch_size)
     timings["certify"], timings["jacobian_spread"] = time.perf_counter() - t, table.seconds
     counts = {"coarse": math.prod(shape), "evaluated": cert.n_evaluated, "passed": cert.n_passed,
               "exempt": cert.n_exempt, "failed": len(cert.failures.lower),
-              "budget_exhausted": cert.budget_exhausted, "stopped_at_floor": cert.stopped_at_floor}
+              "budget_exhausted": cert.budget_exhausted, "stopped_at_floor": cert.stopped_at_floor,
+              "level_inside_domain": white.level_inside}
     return cert, counts
+
+
+class Whitening(NamedTuple):
+    """z = (x - x*) L with P = L L^T, so V_rest(x) = |z|^2: a sublevel set of V_rest is a ball in z. Cells
+    of the z grid follow the ellipsoids however tilted and stretched P is, where cells on the state axes
+    would need to be finer than the ellipsoid's thinnest axis everywhere. level_inside: the largest level
+    whose ellipsoid lies in D (x* + ball(sqrt(c)) L^-1 inside [lo, hi]); the z box is that ball's box."""
+
+    centre: np.ndarray
+    to_z: np.ndarray  # L
+    to_x: np.ndarray  # L^-1
+    level_inside: float
+
+    @staticmethod
+    def of(params: QuadraticParams, lo, hi) -> Whitening:
+        centre, p = np.asarray(params.centre, float), np.asarray(params.p, float)
+        to_z = np.linalg.cholesky(0.5 * (p + p.T))
+        to_x = np.linalg.inv(to_z)
+        reach = np.linalg.norm(to_x, axis=0)  # max of (z L^-1)_j over |z| <= 1
+        level = float(np.min(np.minimum(hi - centre, centre - lo) / reach) ** 2)
+        return Whitening(centre, to_z, to_x, level)
+
+    def to_state(self, z):
+        return self.centre + np.asarray(z, float) @ self.to_x
+
+    def z_step(self, step: Callable) -> Callable:
+        return lambda z: (step(self.to_state(z)) - self.centre) @ self.to_z
+
+    def host_step(self, step: Callable, table: CE.JacobianTable, z_lo, coarse_half, shape, settings: CE.Settings):
+        """A HostStep function for CentredBounds in z: (F~(z_i), [Jc_i, E_c, rho_i]). Jc is taken in the state
+        (central differences that divide by the float32 differences taken) and mapped, L^T J L^-T; E_c is
+        the z table's spread; rho bounds in z the float32 rounding of F and of the cell centre's state."""
+        delta_x = settings.fd_fraction * 2 * (np.abs(coarse_half) @ np.abs(self.to_x))
+
+        def host_step(centres):
+            n, d = centres.shape
+            x = self.to_state(centres)
+            fx = step(x)
+            jx = CE.central_jacobians(step, x, delta_x)
+            jc = np.einsum("km,nkj,ij->nmi", self.to_z, jx, self.to_x)
+            spread = table.spread(CE.coarse_index(centres, z_lo, coarse_half, shape))
+            # F's float32 rounding, and what the float32 cast of x_i moves F by (|J| eps32 |x_i|)
+            rounding_x = (settings.round_eps * CE.F32_EPS * (np.abs(fx) + 1.0)
+                          + np.einsum("nkj,nj->nk", np.abs(jx), CE.F32_EPS * np.abs(x)))
+            rho = rounding_x @ np.abs(self.to_z)
+            return (fx - self.centre) @ self.to_z, np.concatenate([jc.reshape(n, d * d), spread.reshape(n, d * d),
+                                                                   rho], -1)
+
+        return host_step

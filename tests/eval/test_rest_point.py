@@ -129,3 +129,113 @@ def test_a_policy_blind_to_the_cart_has_no_rest_point_in_the_domain(pendulum, pe
     assert res.c_cert == 0.0 and res.certificate is None
     assert res.reason == "the rest point lies outside D"
     assert res.rest.x[1] == pytest.approx(np.pi / 2, abs=0.01) and abs(res.rest.x[0]) > 0.9
+
+
+# ----------------------------------------------------------------------------- the contracting P and the z frame
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contracting_lyapunov_matrix_makes_every_direction_fall_like_the_slowest_mode(seed):
+    """A^T P A = r^2 (P - Q), r = sqrt(rho(A)): x^T A^T P A x <= r^2 x^T P x at every x, exactly; A's own
+    Lyapunov matrix (r = 1) contracts a non-normal A's weakest direction by much less."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(4, 4))
+    a = 0.97 * a / np.abs(np.linalg.eigvals(a)).max()
+    a[0, 3] += 5.0  # strongly non-normal
+    a = 0.97 * a / np.abs(np.linalg.eigvals(a)).max()
+    q = np.diag([1.0, 0.25, 0.25, 0.25])
+    p = RP.contracting_lyapunov_matrix(a, q)
+    r2 = 0.97
+    np.testing.assert_allclose(a.T @ p @ a, r2 * (p - q), rtol=1e-8, atol=1e-8 * np.abs(p).max())
+    x = rng.normal(size=(2000, 4))
+    v = np.einsum("ni,ij,nj->n", x, p, x)
+    v_next = np.einsum("ni,ij,nj->n", x @ a.T, p, x @ a.T)
+    assert np.all(v_next <= r2 * v * (1 + 1e-9))
+    p1 = C.solve_discrete_lyapunov(a, q)
+    worst = np.max(np.einsum("ni,ij,nj->n", x @ a.T, p1, x @ a.T) / np.einsum("ni,ij,nj->n", x, p1, x))
+    assert worst > r2  # with A itself some direction falls by less than 1 - r^2
+    with pytest.raises(ValueError, match="stable"):
+        RP.contracting_lyapunov_matrix(1.01 * a / 0.97, q)
+
+
+def test_whitening_turns_v_rest_into_the_squared_norm_and_its_largest_ball_touches_d():
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(4, 4))
+    p = m @ m.T + 0.1 * np.eye(4)
+    centre = np.array([0.1, -0.2, 0.0, 0.3])
+    lo, hi = np.array([-1.0, -2.0, -2.0, -1.5]), np.array([1.0, 2.0, 2.0, 1.5])
+    params = RP.QuadraticParams(jnp.asarray(p), jnp.asarray(centre))
+    white = RP.Whitening.of(params, lo, hi)
+    centre = white.centre  # x* as params hold it
+    x = centre + rng.normal(size=(500, 4))
+    z = (x - centre) @ white.to_z
+    np.testing.assert_allclose(np.sum(z**2, -1), RP.quadratic_values(params, x), rtol=1e-10)
+    np.testing.assert_allclose(white.to_state(z), x, atol=1e-10)
+    # the ellipsoid {V_rest <= level_inside}: inside D, touching a face (its extreme points along each axis)
+    c = white.level_inside
+    extent = np.sqrt(c * np.diag(np.linalg.inv(np.asarray(params.p, float))))  # max |x_j - x*_j| over the ellipsoid
+    assert np.all(centre + extent <= hi + 1e-9) and np.all(centre - extent >= lo - 1e-9)
+    assert np.isclose(np.minimum(hi - centre - extent, centre - extent - lo).min(), 0.0, atol=1e-9)
+    # a linear step in z is L^T A L^-T
+    a = 0.5 * rng.normal(size=(4, 4))
+    z_step = white.z_step(lambda xs: centre + (xs - centre) @ a.T)
+    np.testing.assert_allclose(z_step(z), z @ (white.to_z.T @ a @ white.to_x.T).T, atol=1e-9)
+
+
+def _cloud(lo, hi, centre):
+    return centre + np.random.default_rng(0).normal(size=(20000, len(lo))) * 0.05 * (hi - lo) / 2
+
+
+def test_lqr_rest_point_certificate_reaches_beyond_the_hole_and_is_sound(pendulum, pendulum_lqr):
+    """The MJX pendulum under its full-state LQR: the z-frame certificate passes the hole by far, stays below
+    the largest ellipsoid in D and the sampled witness bound, and one true step lowers V_rest at sampled
+    points of the certified shell (a small budget: 2x the hole; the default one reaches 8x, 97 % of the
+    largest ellipsoid in D)."""
+    from sacla_jax.eval import certificate as CE
+
+    _, _, k = pendulum_lqr
+    params = RP.linear_policy_params(k)
+    res = RP.certify_rest_point(pendulum, RP.LinearPolicy(), params, points=np.zeros((1, 4)),
+                                settings=CE.Settings(max_evaluations=120_000), witness_sample=_cloud)
+    assert res.c_cert > 1.5 * res.hole_level, res.reason  # 2.0x at this budget, 8x at the default
+    assert res.c_cert <= res.counts["level_inside_domain"] and res.c_cert <= res.witness_level
+    assert res.witness_level > 2 * res.hole_level
+    qp = RP.QuadraticParams(jnp.asarray(res.p), jnp.asarray(res.rest.x))
+    step = CE.closed_loop(pendulum, RP.LinearPolicy(), params, 4096)
+    white = RP.Whitening.of(qp, res.lo, res.hi)
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(20000, 4))
+    z *= np.sqrt(rng.uniform(res.hole_level, res.c_cert, (len(z), 1))) / np.linalg.norm(z, axis=1, keepdims=True)
+    x = white.to_state(z)
+    v, v_next = RP.quadratic_values(qp, x), RP.quadratic_values(qp, step(x))
+    assert np.all(v_next < v)
+    assert np.all((x >= res.lo) & (x <= res.hi))
+
+
+class FlippedOutsideBand:
+    """The LQR within |theta - theta_c| <= width, its sign flipped (pushing the pole over) beyond."""
+
+    def __call__(self, params, x):
+        linear = params["bias"] - x @ params["K"].T
+        inside = jnp.abs(x[:, 1:2] - params["theta_c"]) <= params["width"]
+        return jnp.clip(jnp.where(inside, linear, -linear), -1.0, 1.0)
+
+    def __hash__(self):
+        return hash(type(self))
+
+    def __eq__(self, other):
+        return type(other) is type(self)
+
+
+def test_a_sampled_witness_at_the_hole_skips_the_search(pendulum, pendulum_lqr):
+    """A policy that rests like the LQR but pushes the pole over just outside the tolerance band: the
+    witness sample finds a state just above the hole's level where V_rest does not fall, so no search runs
+    and nothing beyond the hole is claimed."""
+    _, _, k = pendulum_lqr
+    params = {**RP.linear_policy_params(k), "theta_c": jnp.float32(-0.00167), "width": jnp.float32(0.0102)}
+    res = RP.certify_rest_point(pendulum, FlippedOutsideBand(), params, points=np.zeros((1, 4)),
+                                witness_sample=_cloud)
+    assert res.rest.settled and res.rest.spectral_radius < 1.0
+    assert res.hole_level < res.witness_level <= 1.01 * res.hole_level
+    assert res.c_cert == 0.0 and res.certificate is None and res.counts == {"search_skipped": True}
+    assert "nothing beyond the hole can be certified" in res.reason and res.shares["all"] == 0.0

@@ -39,3 +39,11 @@ def test_table_marks_rest_points_and_leaves_out_their_numbers_where_there_is_non
     assert lines[-1].endswith("(an estimated input too small): none")
     flagged = report([*ROWS, {**ROWS[0], "seed": 9, "above_witness": True}], "cmd", "hw").splitlines()
     assert flagged[-1].endswith("(an estimated input too small): sac seed 9")
+
+
+def test_the_reference_row_states_its_certified_level_against_the_largest_ellipsoid_in_d():
+    lqr = {**row("LQR (reference)", "-", 0.4, math.nan, c_up=14.0), "gain": [[1.0, 2.0, 3.0, 4.0]],
+           "c_rest": 8.0, "inside_rest": 8.4, "s_rest": 0.016, "s_up_rest": 0.02}
+    text = "\n".join(summary_lines([*ROWS, lqr]))
+    assert "- LQR (reference): B 40.0 %, c_up/hole 14.000, S_up 2.0 %, S_rest 1.6 %" in text
+    assert "certified to c_rest/hole 8.000, the largest ellipsoid inside D at 8.400" in text

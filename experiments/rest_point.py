@@ -13,8 +13,10 @@ Each RUN_DIR is a trained, exported run directory evaluated with `sacla-jax eval
   in the coordinates where it is |z|^2 (eval/rest_point.py): its certified share S_rest, and c_up / c_hole,
   c_up the lowest V_rest above the hole at a sample of D where a true step does not lower it (an upper bound
   of any certificate of V_rest; at most 1.01 skips the search).
---lqr adds a full-state LQR of the env's linearisation (Q = diag(1 / w^2), w D's half widths, R = 1) as
-the reference of a smooth controller, with its own basin rollouts.
+--lqr adds full-state LQRs of the env's linearisation (Q = diag(1 / w^2), w D's half widths, the cart's
+entries times 1, 1e-2, 1e-4; R = 1) as references of smooth controllers, with their own basin rollouts, and
+for each a V_set of its pole block alone (pole_v_set): its witness bound says whether any V that is zero on
+the whole cart cylinder can be certified past the hole for that controller.
 """
 
 from __future__ import annotations
@@ -101,25 +103,64 @@ def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> li
     return rows
 
 
-def lqr_row(env_name: str, n_samples: int, log) -> dict:
-    """The full-state LQR reference: its gain, basin on the env's basin points and rest-point numbers."""
+LQR_CART_WEIGHTS = (1.0, 1e-2, 1e-4)  # --lqr's rows: full-state, then ever gentler on the cart
+
+
+def pole_v_set(env, step, rest: RP.RestPoint, converged, points, feasible, rng, n: int) -> dict:
+    """A V_set for a linear controller: the contracting quadratic of its pole block (theta, theta_dot) at
+    x*, zero on the whole cart cylinder like the learned ones. Its hole (the tolerance box, cart free), its
+    witness bound from a sample of D (the image checked on the pole's axes only, the cart assumed in D as
+    the V_set certificate does) and the share of the basin below that bound: no certificate of it reaches
+    more."""
+    desc = CE.describe(env)
+    lo, hi = CE.domain(desc)
+    reg = np.flatnonzero(desc.regulated)
+    block = rest.jacobian[np.ix_(reg, reg)]
+    if not np.abs(np.linalg.eigvals(block)).max() < 1:
+        return {"hole_vset": math.nan, "witness_vset": math.nan, "s_up_vset_of_basin": math.nan}
+    p = np.zeros((len(lo), len(lo)))
+    p[np.ix_(reg, reg)] = RP.contracting_lyapunov_matrix(block, np.diag(1.0 / (0.5 * (hi - lo)[reg]) ** 2))
+    centre = np.where(desc.regulated, rest.x, 0.0)
+    params = RP.QuadraticParams(jnp.asarray(p), jnp.asarray(centre))
+    hole = RP.rest_hole_level(params, desc)
+    cloud = _samples(rng, lo, hi, centre, n)[n:]
+    cloud[:, ~desc.regulated] = rng.uniform(lo[~desc.regulated], hi[~desc.regulated], (n, int((~desc.regulated).sum())))
+    free_lo, free_hi = np.where(desc.regulated, lo, -np.inf), np.where(desc.regulated, hi, np.inf)
+    c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(params, x), free_lo, free_hi, hole,
+                                   np.concatenate([rng.uniform(lo, hi, (n, len(lo))), cloud]))
+    below = (RP.quadratic_values(params, points) < c_up) & converged
+    basin_share = converged[feasible].mean()
+    return {"hole_vset": hole, "witness_vset": c_up,
+            "s_up_vset_of_basin": float(below[feasible].mean() / basin_share) if basin_share > 0 else math.nan}
+
+
+def lqr_row(env_name: str, n_samples: int, log, cart_weight: float = 1.0) -> dict:
+    """A full-state LQR reference (Q = diag(1 / w^2), the cart's entries times cart_weight): its gain, basin
+    on the env's basin points, rest-point numbers and the pole-only V_set's witness bound."""
     env = envs.make(env_name)
     desc = CE.describe(env)
     lo, hi = CE.domain(desc)
     a, b = RP.linearise(env)
-    k = RP.lqr_gain(a, b, np.diag(1.0 / (0.5 * (hi - lo)) ** 2), np.eye(b.shape[1]))
+    weights = np.where(desc.regulated, 1.0, cart_weight)
+    k = RP.lqr_gain(a, b, np.diag(weights / (0.5 * (hi - lo)) ** 2), np.eye(b.shape[1]))
     params = RP.linear_policy_params(k)
     ps = basin.basin_points(env)
     points = np.asarray(ps.points)
     subsets = {name: np.asarray(m) for name, m in env.point_subsets(points).items()}
     per_point = basin.rollout_basin(env, basin.start_states(env, points), lambda x: RP.LinearPolicy()(params, x),
                                     lambda x: jnp.zeros(x.shape[0]))
-    row = {"method": "LQR (reference)", "seed": "-", "form": "-", "gain": k.tolist(),
-           "basin": float(np.asarray(per_point["converged"])[subsets[FEASIBLE]].mean()),
-           "s_cert": math.nan, "hole_vset": math.nan, "witness_vset": math.nan,
+    converged = np.asarray(per_point["converged"])
+    label = "LQR (reference)" if cart_weight == 1.0 else f"LQR, cart weight {cart_weight:g}"
+    row = {"method": label, "seed": "-", "form": "-", "gain": k.tolist(), "cart_weight": cart_weight,
+           "basin": float(converged[subsets[FEASIBLE]].mean()), "s_cert": math.nan,
            **rest_row(env, RP.LinearPolicy(), params, points, subsets, np.random.default_rng(0), n_samples)}
-    log(f"LQR: K {np.round(k, 3).tolist()}, B {row['basin']:.3f}, S_rest {row['s_rest']:.3f}, "
-        f"c_up/c_hole {row['c_up_rest'] / row['hole_rest']:.3f}")
+    step = CE.closed_loop(env, RP.LinearPolicy(), params, 4096)
+    rest = RP.find_rest_point(CE.closed_loop(env, RP.LinearPolicy(), params, 16), np.zeros(len(lo)))
+    row.update(pole_v_set(env, step, rest, converged, points, subsets[FEASIBLE], np.random.default_rng(1),
+                          n_samples))
+    log(f"{label}: K {np.round(k, 3).tolist()}, B {row['basin']:.3f}, S_rest {row['s_rest']:.3f}, "
+        f"c_up/c_hole {row['c_up_rest'] / row['hole_rest']:.3f}, pole V_set witness/hole "
+        f"{row['witness_vset'] / row['hole_vset']:.3f}")
     return row
 
 
@@ -170,27 +211,29 @@ def summary_lines(rows: list[dict]) -> list[str]:
     for r in rows:
         if r["seed"] == "-":
             ratio = _ratio(r["c_up_rest"], r["hole_rest"])
+            pole = _ratio(r.get("witness_vset", math.nan), r.get("hole_vset", math.nan))
             lines.append(f"- {r['method']}: B {_pct(r['basin'])} %, c_up/hole {ratio}, "
                          f"S_up {_pct(r.get('s_up_rest', math.nan))} %, S_rest {_pct(r['s_rest'])} % (gain K "
                          f"{np.round(r['gain'], 3).tolist()}; certified to c_rest/hole "
                          f"{_ratio(r['c_rest'], r['hole_rest'])}, the largest ellipsoid inside D at "
-                         f"{_ratio(r.get('inside_rest', math.nan), r['hole_rest'])}): a smooth controller is "
-                         "certified beyond the hole, but the largest quadratic set inside D holds a small part "
-                         "of its basin.")
+                         f"{_ratio(r.get('inside_rest', math.nan), r['hole_rest'])}); a V_set of its pole block "
+                         f"alone: witness/hole {pole}, at most {_pct(r.get('s_up_vset_of_basin', math.nan))} % "
+                         "of B below it.")
     return lines
 
 
 def report(rows: list[dict], command: str, hardware: str) -> str:
     lines = ["# Where the certificate falls short: learned V_set, rest point, LQR reference", "",
-             "Per run, on the true MJX closed loop; shares in % of the feasible points (|theta| <= pi/2) of the "
-             "71 x 71 slice. witness/hole: the lowest learned V_set at a certificate grid centre where one true "
-             "step does not lower it, over its hole level: at <= 1 no certificate of that V reaches beyond the "
-             "hole. rest point: the cart's place at x* (F(x*) = x*), none when the rollout from 0 does not come "
-             "to rest; rho, rho_reg: spectral radius of dF/dx at x*, on all axes and on (theta, theta_dot) "
-             "alone. S_rest: the certified share of V_rest, the contracting discrete-Lyapunov quadratic at x* "
-             "(certified in the coordinates where it is |z|^2; no search where c_up/hole <= 1.01); c_up/hole: "
-             "the witness bound for V_rest from a sample of D, S_up the share below c_up (an upper bound of "
-             "S_rest). experiments/rest_point.py says how each is computed.", "",
+             "Per run, on the true MJX closed loop; shares in % of the feasible points (|theta| <= pi/2) of the 71"
+             " x 71 slice. witness/hole: the lowest learned V_set at a certificate grid centre where one true step"
+             " does not lower it, over its hole level: at <= 1 no certificate of that V reaches beyond the hole "
+             "(LQR rows: a V_set of the pole's block alone, the contracting quadratic of its linearisation, "
+             "witness from a sample of D). rest point: the cart's place at x* (F(x*) = x*), none when the rollout "
+             "from 0 does not come to rest; rho, rho_reg: spectral radius of dF/dx at x*, on all axes and on "
+             "(theta, theta_dot) alone. S_rest: the certified share of V_rest, the contracting discrete-Lyapunov "
+             "quadratic at x* (certified in the coordinates where it is |z|^2; no search where c_up/hole <= 1.01);"
+             " c_up/hole: the witness bound for V_rest from a sample of D, S_up the share below c_up (an upper "
+             "bound of S_rest). experiments/rest_point.py says how each is computed.", "",
              f"Command: `{command}`", "", f"Hardware: {hardware}", "", "## Summary", "", *summary_lines(rows), "",
              "## Per run", "",
              "| method | seed | B | S_cert | witness/hole (V_set) | rest point (cart) | rho | rho_reg | S_rest | "
@@ -232,7 +275,7 @@ def main(argv=None) -> int:
         return 0
     rows = [row for d in args.run_dirs for row in run_rows(d, methods, args.samples, log)]
     if args.lqr:
-        rows.append(lqr_row("pendulum", args.samples, log))
+        rows += [lqr_row("pendulum", args.samples, log, w) for w in LQR_CART_WEIGHTS]
     if not rows:
         raise SystemExit("rest_point: no runs (give RUN_DIRs or --lqr)")
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,8 @@
 
 import math
 
+import numpy as np
+
 from experiments.rest_point import report, summary_lines
 
 
@@ -43,7 +45,34 @@ def test_table_marks_rest_points_and_leaves_out_their_numbers_where_there_is_non
 
 def test_the_reference_row_states_its_certified_level_against_the_largest_ellipsoid_in_d():
     lqr = {**row("LQR (reference)", "-", 0.4, math.nan, c_up=14.0), "gain": [[1.0, 2.0, 3.0, 4.0]],
-           "c_rest": 8.0, "inside_rest": 8.4, "s_rest": 0.016, "s_up_rest": 0.02}
+           "c_rest": 8.0, "inside_rest": 8.4, "s_rest": 0.016, "s_up_rest": 0.02, "hole_vset": 2.0,
+           "witness_vset": 2.002, "s_up_vset_of_basin": 0.012}
     text = "\n".join(summary_lines([*ROWS, lqr]))
     assert "- LQR (reference): B 40.0 %, c_up/hole 14.000, S_up 2.0 %, S_rest 1.6 %" in text
     assert "certified to c_rest/hole 8.000, the largest ellipsoid inside D at 8.400" in text
+    assert "a V_set of its pole block alone: witness/hole 1.001, at most 1.2 % of B below it." in text
+
+
+def test_a_pole_only_v_set_fails_at_the_hole_exactly_when_the_cart_drives_the_pole():
+    """A linear closed loop x' = A x on the pendulum's axes (x, theta, x_dot, theta_dot) whose pole block
+    contracts: uncoupled from the cart, the pole's quadratic falls everywhere (no witness); with the cart's
+    velocity driving theta_dot, a state just outside the hole with a fast cart raises it."""
+    import envs
+    from experiments.rest_point import pole_v_set
+    from sacla_jax.eval import rest_point as RP
+
+    env = envs.make("pendulum").unwrapped
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.5, 0.5, (400, 4))
+    converged, feasible = np.ones(400, bool), np.ones(400, bool)
+
+    def numbers(coupling):
+        a = np.array([[1.0, 0.0, 0.04, 0.0], [0.0, 0.9, 0.0, 0.04], [0.0, 0.0, 0.98, 0.0], [0.0, -0.1, coupling, 0.9]])
+        rest = RP.RestPoint(np.zeros(4), True, 0.0, a)
+        return pole_v_set(env, lambda x: np.asarray(x) @ a.T, rest, converged, points, feasible, rng, 20000)
+
+    free, driven = numbers(0.0), numbers(0.05)
+    assert free["witness_vset"] == math.inf and free["s_up_vset_of_basin"] == 1.0
+    assert driven["hole_vset"] == free["hole_vset"] > 0
+    assert driven["hole_vset"] < driven["witness_vset"] < 1.05 * driven["hole_vset"]
+    assert driven["s_up_vset_of_basin"] < 0.1

@@ -430,7 +430,7 @@ def main(argv=None) -> int:
         print(f"wrote {out}")
         rest = results.with_name(f"{results.stem}_rest_point.md")
         rows = rest_point_report.run_rows(structural, (), 100_000, print) + [
-            rest_point_report.lqr_row(args.env, 100_000, print)]
+            rest_point_report.lqr_row(args.env, 100_000, print, w) for w in rest_point_report.LQR_CART_WEIGHTS]
         rest.write_text(rest_point_report.report(rows, command, hardware))
         rest.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
         print(f"wrote {rest}")

@@ -44,6 +44,17 @@ def settle_penalty(v_x, v_next, kappa, delta: float = DELTA):
     return jnp.minimum(1.0, margin_hinge(v_x, v_next, kappa, delta))
 
 
+def smoothness_loss(a_x, a_next, a_noisy):
+    """The actor's smoothness (cert:BETA:smooth, after CAPS, Mysore et al. 2021), on deterministic
+    actions (n, a): mean ||a(x) - a(x')||^2 over replayed transitions (temporal) plus mean
+    ||a(x) - a(x + sigma eps)||^2 (spatial). Squared, so its gradient vanishes with the
+    difference. A policy whose action jumps at the scale of the tolerance box has no
+    linearisation there, and no quadratic certifies it (docs/limitations.md)."""
+    temporal = jnp.mean(jnp.sum((a_x - a_next) ** 2, -1))
+    spatial = jnp.mean(jnp.sum((a_x - a_noisy) ** 2, -1))
+    return temporal + spatial
+
+
 def risk_with_margin(lie, v_x, v_goal, kappa):
     """The paper's Lyapunov risk with a margin on the replayed states,
     E[max(0, LV(x) + kappa V(x)) + V(g)^2]: the paper's eq. 2 at kappa = 0."""

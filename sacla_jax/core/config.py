@@ -34,8 +34,9 @@ class ConfigError(ValueError):
 
 
 # options of the cert method: ingredients left out (no-*), the true step for its Lie
-# derivative (true-lie), and a policy paid for steps that contract V (settle)
-CERT_FLAGS = ("no-margin", "no-domain", "no-cex", "true-lie", "settle")
+# derivative (true-lie), a policy paid for steps that contract V (settle), and a policy
+# kept smooth in its state (smooth)
+CERT_FLAGS = ("no-margin", "no-domain", "no-cex", "true-lie", "settle", "smooth")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,17 +62,17 @@ class Method:
             return (1.0 - self.beta, self.beta, 0.0)
         return (1.0 - self.beta, 0.0, self.beta)
 
-    def certificate_weights(self, kappa: float) -> tuple[float, float, float, float, float]:
-        """(kappa, w_domain, w_cex, w_true_lie, w_settle) of the certificate terms
+    def certificate_weights(self, kappa: float, smooth_weight: float = 1.0) -> tuple[float, ...]:
+        """(kappa, w_domain, w_cex, w_true_lie, w_settle, w_smooth) of the certificate terms
         (core/certificate_loss.py): all 0 but for cert, whose flags switch each one. The
         settle penalty's weight is w_r = 1 - beta: at most a pendulum step's reward, so
         ending an episode never pays."""
         if self.name != "cert":
-            return (0.0, 0.0, 0.0, 0.0, 0.0)
+            return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         on = set(self.flags)
         return (0.0 if "no-margin" in on else kappa, 0.0 if "no-domain" in on else 1.0,
                 0.0 if "no-cex" in on else 1.0, 1.0 if "true-lie" in on else 0.0,
-                1.0 - self.beta if "settle" in on else 0.0)
+                1.0 - self.beta if "settle" in on else 0.0, smooth_weight if "smooth" in on else 0.0)
 
 
 def _parse_flags(spec: str, text: str) -> tuple[str, ...]:
@@ -166,6 +167,8 @@ class Config:
     cert_cex_batch: int = _field(256, "cert: counterexamples kept and moved per run")
     cert_cex_step: float = _field(0.01, "cert: counterexample ascent step, a fraction of the domain width")
     cert_cex_refresh: float = _field(0.05, "cert: share of counterexamples redrawn each step")
+    cert_smooth_weight: float = _field(1.0, "cert:BETA:smooth: weight of the actor's smoothness loss")
+    cert_smooth_noise: float = _field(0.01, "cert:BETA:smooth: std of the state perturbation it compares with")
     # Lie derivative: "sample" draws lie_samples WM next states (the paper's estimator);
     # "mean" uses the WM mean once (cheap variant).
     lie_estimator: str = _field("sample", "Lie derivative from WM draws (sample, the paper's) or the WM mean (mean)")
@@ -223,6 +226,11 @@ class Config:
     def settle_terms(self) -> bool:
         """Whether the program computes the settle penalty of the shaped reward (a cert run with settle)."""
         return any(m.name == "cert" and "settle" in m.flags for m in self.method_objs)
+
+    @property
+    def smooth_terms(self) -> bool:
+        """Whether the program computes the actor's smoothness loss (a cert run with smooth)."""
+        return any(m.name == "cert" and "smooth" in m.flags for m in self.method_objs)
 
     @property
     def num_runs(self) -> int:
@@ -295,6 +303,8 @@ class Config:
         _in_range("cert_kappa", self.cert_kappa, 0.0, 1.0, include_high=False)
         _in_range("cert_cex_step", self.cert_cex_step, 0.0, 1.0)
         _in_range("cert_cex_refresh", self.cert_cex_refresh, 0.0, 1.0)
+        _positive_float("cert_smooth_weight", self.cert_smooth_weight)
+        _positive_float("cert_smooth_noise", self.cert_smooth_noise, allow_zero=False)
         for name in ("actor_hidden", "critic_hidden", "nlf_hidden", "wm_hidden"):
             widths = getattr(self, name)
             if not isinstance(widths, tuple) or not widths or not all(
@@ -487,6 +497,7 @@ class RunHyperparams(NamedTuple):
     w_cex: jnp.ndarray = 0.0
     w_true_lie: jnp.ndarray = 0.0
     w_settle: jnp.ndarray = 0.0  # the shaped reward's settle penalty (cert:BETA:settle)
+    w_smooth: jnp.ndarray = 0.0  # the actor's smoothness loss (cert:BETA:smooth)
 
 
 def run_hyperparams(config: Config) -> RunHyperparams:
@@ -495,7 +506,8 @@ def run_hyperparams(config: Config) -> RunHyperparams:
     methods = {m.label: m for m in config.method_objs}
     of_run = [methods[r["method"].split(" ")[0]] for r in rows]
     w = jnp.asarray([m.weights for m in of_run], jnp.float32)
-    c = jnp.asarray([m.certificate_weights(config.cert_kappa) for m in of_run], jnp.float32)
+    c = jnp.asarray([m.certificate_weights(config.cert_kappa, config.cert_smooth_weight) for m in of_run],
+                    jnp.float32)
     per_run = lambda field: jnp.asarray([r.get(field, getattr(config, field)) for r in rows], jnp.float32)
     return RunHyperparams(
         w_r=w[:, 0],
@@ -507,4 +519,5 @@ def run_hyperparams(config: Config) -> RunHyperparams:
         w_cex=c[:, 2],
         w_true_lie=c[:, 3],
         w_settle=c[:, 4],
+        w_smooth=c[:, 5],
     )

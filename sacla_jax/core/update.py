@@ -236,10 +236,27 @@ def _critic_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, 
     return params, opt_state, value
 
 
+def _smoothness_grads(nets: Networks, actor_params, hp: RunHyperparams, x, next_obs, noise_std: float, key):
+    """w_smooth x the gradient of certificate_loss.smoothness_loss w.r.t. the actor (cert:BETA:smooth)."""
+    noisy = x + noise_std * jax.random.normal(key, x.shape, x.dtype)
+    n = x.shape[0]
+
+    def loss(ap):
+        mean, _ = nets.actor.apply(ap, jnp.concatenate([x, next_obs, noisy]), method=Actor.gaussian)
+        a = jnp.tanh(mean)
+        return certificate_loss.smoothness_loss(a[:n], a[n:2 * n], a[2 * n:])
+
+    return jax.tree_util.tree_map(lambda g: hp.w_smooth * g, jax.grad(loss)(actor_params))
+
+
 def _actor_step(nets: Networks, p: Params, opt: OptStates, hp: RunHyperparams, x, pi_x, pi_vjp,
-                critic_params, key):
-    """4. Actor against the updated critics."""
+                critic_params, key, smooth=None):
+    """4. Actor against the updated critics; smooth: (next_obs, noise std, key) adds the smoothness
+    loss's gradient (a cert run with smooth; compiled in only then)."""
     value, logp, grads = actor_loss_and_grad(nets, critic_params, x, pi_x, pi_vjp, jnp.exp(p.log_alpha), key)
+    if smooth is not None:
+        extra = _smoothness_grads(nets, p.actor, hp, x, *smooth)
+        grads = jax.tree_util.tree_map(jnp.add, grads, extra)
     params, opt_state = _apply(p.actor, grads, opt.actor, hp.actor_lr)
     return params, opt_state, value, logp
 
@@ -322,8 +339,11 @@ def make_update(nets: Networks, config: Config, equilibrium, action_size: int, c
         pi_next = jax.lax.stop_gradient(pi_next)
         critic_params, critic_opt, critic_loss = jax.named_call(_critic_step, name="critic_update")(
             nets, p, opt, hp, batch, reward, pi_next, k_next)
+        smooth = None
+        if config.smooth_terms:  # a key of its own: the other programs draw as before
+            smooth = (batch.next_obs, config.cert_smooth_noise, jax.random.fold_in(key, 11))
         actor_params, actor_opt, actor_loss, logp = jax.named_call(_actor_step, name="actor_update")(
-            nets, p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new)
+            nets, p, opt, hp, x, pi_x, pi_vjp, critic_params, k_new, smooth)
         log_alpha, alpha_opt = jax.named_call(_alpha_step, name="alpha_update")(p, opt, hp, logp, target_entropy)
         # 6. Target networks (Polyak).
         with jax.named_scope("target_update"):

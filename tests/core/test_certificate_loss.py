@@ -117,3 +117,43 @@ def test_cert_methods_are_data_and_the_papers_methods_get_zero_weights():
     for bad, message in bad_specs:
         with pytest.raises(ConfigError, match=message):
             parse_method(bad)
+
+
+def test_smoothness_loss_by_hand_and_its_weight_is_data():
+    a_x = jnp.array([[0.5], [-0.2]])
+    a_next = jnp.array([[0.1], [-0.2]])
+    a_noisy = jnp.array([[0.5], [0.4]])
+    # temporal mean(0.16, 0) + spatial mean(0, 0.36)
+    np.testing.assert_allclose(C.smoothness_loss(a_x, a_next, a_noisy), 0.08 + 0.18, rtol=1e-6)
+    assert float(C.smoothness_loss(a_x, a_x, a_x)) == 0.0
+    config = preset("pendulum", methods=("sacla:0.5", "cert:0.5", "cert:0.5:smooth"), seeds=1, cert_smooth_weight=2.0)
+    np.testing.assert_allclose(run_hyperparams(config).w_smooth, [0.0, 0.0, 2.0])
+    assert config.smooth_terms and not preset("pendulum", methods=("cert:0.5",)).smooth_terms
+    for field, value in (("cert_smooth_noise", 0.0), ("cert_smooth_weight", -1.0)):
+        with pytest.raises(ConfigError, match=field):
+            preset("pendulum", methods=("cert:0.5:smooth",), **{field: value})
+
+
+def test_a_step_along_the_smoothness_gradient_makes_the_actor_smoother():
+    """update._smoothness_grads on a random actor: a small step against it lowers the loss it is the
+    gradient of, and a zero weight gives zero gradients (the other runs of a vmapped program)."""
+    from sacla_jax.core import update as U
+
+    config = preset("pendulum", methods=("cert:0.5:smooth",), seeds=1, actor_hidden=(32, 32))
+    nets = U.make_networks(config, 4, 1)
+    params = nets.actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)))
+    k_x, k_next, k_noise = jax.random.split(jax.random.PRNGKey(1), 3)
+    x = jax.random.normal(k_x, (256, 4))
+    next_obs = x + 0.05 * jax.random.normal(k_next, x.shape)
+    hp = run_hyperparams(config)._replace(w_smooth=jnp.float32(1.0))
+
+    def loss(ap):
+        noisy = x + 0.01 * jax.random.normal(k_noise, x.shape)
+        a = [jnp.tanh(nets.actor.apply(ap, obs, method=type(nets.actor).gaussian)[0]) for obs in (x, next_obs, noisy)]
+        return C.smoothness_loss(*a)
+
+    grads = U._smoothness_grads(nets, params, hp, x, next_obs, 0.01, k_noise)
+    stepped = jax.tree_util.tree_map(lambda p, g: p - 0.05 * g, params, grads)
+    assert float(loss(stepped)) < float(loss(params))
+    zero = U._smoothness_grads(nets, params, hp._replace(w_smooth=jnp.float32(0.0)), x, next_obs, 0.01, k_noise)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(zero))

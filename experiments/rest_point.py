@@ -47,8 +47,8 @@ def _samples(rng, lo, hi, centre, n: int) -> np.ndarray:
     return np.concatenate([rng.uniform(lo, hi, (n, len(lo))), cloud])
 
 
-def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -> dict:
-    """The rest-point numbers of one closed loop (module docstring)."""
+def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -> tuple[dict, RP.RestCertificate]:
+    """The rest-point numbers of one closed loop (module docstring), and its certificate."""
     desc = CE.describe(env)
     start = time.perf_counter()
     res = RP.certify_rest_point(env, policy, policy_params, points=points, masks=subsets,
@@ -68,7 +68,7 @@ def rest_row(env, policy, policy_params, points, subsets, rng, n_samples: int) -
         # means the estimated Jacobian spread was too small
         row["above_witness"] = bool(res.c_cert > c_up)
     row["seconds"] = time.perf_counter() - start
-    return row
+    return row, res
 
 
 def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> list[dict]:
@@ -94,7 +94,7 @@ def run_rows(run_dir: Path, methods: tuple[str, ...], n_samples: int, log) -> li
                "witness_vset": cert.get("counts", {}).get("witness_level", math.nan),
                # the sample of D is the run's own (seeded by its index), whichever runs --methods keeps
                **rest_row(env, CE.ActorPolicy(nets.actor), actor, points, subsets, np.random.default_rng(r),
-                          n_samples)}
+                          n_samples)[0]}
         log(f"{meta['method']} seed {meta['seed']}: rest {np.round(row['rest_point'], 4).tolist()} "
             f"rho {row['rho']:.3f} (regulated {row['rho_regulated']:.3f}), S_rest {row['s_rest']:.3f}, "
             f"c_up/c_hole {row['c_up_rest'] / row['hole_rest'] if row['hole_rest'] else math.nan:.3f}, "
@@ -123,11 +123,11 @@ def pole_v_set(env, step, rest: RP.RestPoint, converged, points, feasible, rng, 
     centre = np.where(desc.regulated, rest.x, 0.0)
     params = RP.QuadraticParams(jnp.asarray(p), jnp.asarray(centre))
     hole = RP.rest_hole_level(params, desc)
-    cloud = _samples(rng, lo, hi, centre, n)[n:]
-    cloud[:, ~desc.regulated] = rng.uniform(lo[~desc.regulated], hi[~desc.regulated], (n, int((~desc.regulated).sum())))
-    free_lo, free_hi = np.where(desc.regulated, lo, -np.inf), np.where(desc.regulated, hi, np.inf)
-    c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(params, x), free_lo, free_hi, hole,
-                                   np.concatenate([rng.uniform(lo, hi, (n, len(lo))), cloud]))
+    samples = _samples(rng, lo, hi, centre, n)  # the cloud about x* on the pole, uniform on the cart
+    free = ~desc.regulated
+    samples[n:, free] = rng.uniform(lo[free], hi[free], (n, int(free.sum())))
+    free_lo, free_hi = np.where(free, -np.inf, lo), np.where(free, np.inf, hi)
+    c_up, _ = RP.level_upper_bound(step, lambda x: RP.quadratic_values(params, x), free_lo, free_hi, hole, samples)
     below = (RP.quadratic_values(params, points) < c_up) & converged
     basin_share = converged[feasible].mean()
     return {"hole_vset": hole, "witness_vset": c_up,
@@ -152,11 +152,11 @@ def lqr_row(env_name: str, n_samples: int, log, cart_weight: float = 1.0) -> dic
     converged = np.asarray(per_point["converged"])
     label = "LQR (reference)" if cart_weight == 1.0 else f"LQR, cart weight {cart_weight:g}"
     row = {"method": label, "seed": "-", "form": "-", "gain": k.tolist(), "cart_weight": cart_weight,
-           "basin": float(converged[subsets[FEASIBLE]].mean()), "s_cert": math.nan,
-           **rest_row(env, RP.LinearPolicy(), params, points, subsets, np.random.default_rng(0), n_samples)}
+           "basin": float(converged[subsets[FEASIBLE]].mean()), "s_cert": math.nan}
+    numbers, res = rest_row(env, RP.LinearPolicy(), params, points, subsets, np.random.default_rng(0), n_samples)
+    row.update(numbers)
     step = CE.closed_loop(env, RP.LinearPolicy(), params, 4096)
-    rest = RP.find_rest_point(CE.closed_loop(env, RP.LinearPolicy(), params, 16), np.zeros(len(lo)))
-    row.update(pole_v_set(env, step, rest, converged, points, subsets[FEASIBLE], np.random.default_rng(1),
+    row.update(pole_v_set(env, step, res.rest, converged, points, subsets[FEASIBLE], np.random.default_rng(1),
                           n_samples))
     log(f"{label}: K {np.round(k, 3).tolist()}, B {row['basin']:.3f}, S_rest {row['s_rest']:.3f}, "
         f"c_up/c_hole {row['c_up_rest'] / row['hole_rest']:.3f}, pole V_set witness/hole "
